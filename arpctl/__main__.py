@@ -1,0 +1,5 @@
+import sys
+
+from arpctl.cli import main
+
+sys.exit(main())

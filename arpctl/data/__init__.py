@@ -1,0 +1,1 @@
+"""The dataset format (LeRobotDataset v3.0 layout): writing, reading chunks, stats."""
