@@ -1,0 +1,287 @@
+"""Ablation grids: a spec x columns (tasks or datasets) x seeds -> cells; each cell is a normal run folder.
+
+Layout of an ablation folder:
+  ablation.json                 what was asked (table, columns and their datasets, seeds, budget, options)
+  data/<task>/                  demos collected for --task columns
+  cells/<column>/<variant>/seed-<s>/    an `arpctl train` run (+ offline.json when scored offline)
+  curves.png, tsne.png          with --plot
+
+Cells that only differ in Stage II share one Stage I: the first of them trains it, the others
+start from it with `--tokenizer-from` (the plan puts them in a later wave). Finished cells are
+reused; interrupted ones resume.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shlex
+import subprocess
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from arpctl.ablation_spec import AblationSpec, load_spec
+from arpctl.errors import ArpctlError, UsageError
+from arpctl.fsutil import atomic_write_json, read_json
+from arpctl.progress import Progress
+
+log = logging.getLogger("arpctl")
+
+MANIFEST = "ablation.json"
+OFFLINE = "offline.json"
+
+# Training budgets (epochs) and the evaluation protocol. "paper": 20 episodes per evaluation,
+# evaluated regularly over training, top-5 score. "small": minutes per cell on a laptop CPU.
+BUDGETS = {
+    "small": {"tokenizer_epochs": 30, "policy_epochs": 30, "eval_every": 10, "eval_episodes": 10},
+    "paper": {"tokenizer_epochs": 100, "policy_epochs": 100, "eval_every": 10, "eval_episodes": 20},
+}
+# Stage I options: cells agreeing on all of these (and on the seed) can share one tokenizer
+STAGE_ONE_FLAGS = ("--quantizer", "--fsq-levels", "--vq-codebook-size", "--vq-commitment", "--lfq-bits",
+                   "--lfq-entropy-weight", "--decoder", "--align-weight", "--align-temperature", "--horizon",
+                   "--downsample", "--tokenizer-epochs", "--lr", "--history", "--batch-size",
+                   "--val-episodes", "--steps-per-epoch", "--seed")
+
+
+@dataclass
+class Column:
+    name: str                 # a task name or a dataset folder name
+    dataset: str              # the dataset the column's cells train on
+    simulator_task: str = ""  # Meta-World task to evaluate on ("" = score offline)
+
+
+@dataclass
+class Plan:
+    table: str
+    columns: list[Column]
+    seeds: int
+    budget: str
+    options: list[str] = field(default_factory=list)   # extra `arpctl train` flags for every cell
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, doc: dict) -> "Plan":
+        return cls(doc["table"], [Column(**c) for c in doc["columns"]], doc["seeds"], doc["budget"],
+                   doc.get("options", []))
+
+
+@dataclass
+class Cell:
+    column: Column
+    variant: str
+    seed: int
+    folder: Path
+    train_args: list[str]
+    tokenizer_from: Path | None = None   # another cell whose Stage I this one reuses
+
+    @property
+    def id(self) -> str:
+        return f"{self.column.name}/{self.variant}/seed-{self.seed}"
+
+    def train_command(self) -> list[str]:
+        cmd = ["arpctl", "train", self.column.dataset, "--out", str(self.folder), *self.train_args]
+        if self.tokenizer_from is not None:
+            cmd += ["--stage", "policy", "--tokenizer-from", str(self.tokenizer_from)]
+        return cmd
+
+    def eval_command(self) -> list[str] | None:
+        if self.column.simulator_task:
+            return None  # the training run evaluates in the simulator itself (--eval-every)
+        return ["arpctl", "eval", str(self.folder), "--dataset", self.column.dataset, "--no-progress"]
+
+
+def _flag_value(args: list[str], flag: str) -> str | None:
+    value = None
+    for i, arg in enumerate(args[:-1]):
+        if arg == flag:
+            value = args[i + 1]
+    return value
+
+
+def stage_one_signature(args: list[str]) -> tuple:
+    return tuple((flag, _flag_value(args, flag)) for flag in STAGE_ONE_FLAGS)
+
+
+def build_cells(plan: Plan, spec: AblationSpec, root: Path) -> list[Cell]:
+    budget = BUDGETS[plan.budget]
+    cells = []
+    for column in plan.columns:
+        owners: dict[tuple, Cell] = {}
+        for seed in range(plan.seeds):
+            for variant in spec.variants:
+                args = ["--seed", str(seed), "--tokenizer-epochs", str(budget["tokenizer_epochs"]),
+                        "--policy-epochs", str(budget["policy_epochs"])]
+                if column.simulator_task:
+                    args += ["--eval-every", str(budget["eval_every"]), "--eval-episodes",
+                             str(budget["eval_episodes"]), "--eval-task", column.simulator_task,
+                             "--val-episodes", "0"]
+                args += [*plan.options, *variant.args, "--no-progress", "--no-plot"]
+                cell = Cell(column, variant.name, seed, root / "cells" / column.name / variant.name / f"seed-{seed}",
+                            args)
+                owner = owners.setdefault(stage_one_signature(args), cell)
+                if owner is not cell:
+                    cell.tokenizer_from = owner.folder
+                cells.append(cell)
+    return cells
+
+
+def cell_finished(cell: Cell) -> bool:
+    from arpctl.runs import stage_done
+
+    if not stage_done(cell.folder, "policy"):
+        return False
+    return bool(cell.column.simulator_task) or (cell.folder / OFFLINE).is_file()
+
+
+def cell_result(cell: Cell) -> float | None:
+    """The cell's number for the table: top-5 success score, or the offline refined-action L1."""
+    from arpctl.rollout import EVAL_FILE, top5_score
+    from arpctl.runs import read_jsonl
+
+    if not cell_finished(cell):
+        return None
+    if cell.column.simulator_task:
+        rates = [r["success_rate"] for r in read_jsonl(cell.folder / EVAL_FILE)]
+        return top5_score(rates) if rates else None
+    return float(read_json(cell.folder / OFFLINE)["refined_l1"])
+
+
+def plan_lines(cells: list[Cell]) -> list[dict]:
+    """One JSON-able record per cell; wave 1 cells need their wave 0 owner finished first."""
+    lines = []
+    for cell in cells:
+        commands = [cell.train_command()]
+        if cell.eval_command():
+            commands.append(cell.eval_command() + [">", str(cell.folder / OFFLINE)])
+        lines.append({"cell": cell.id, "wave": 0 if cell.tokenizer_from is None else 1,
+                      "after": None if cell.tokenizer_from is None else
+                      next(c.id for c in cells if c.folder == cell.tokenizer_from),
+                      "finished": cell_finished(cell),
+                      "command": " && ".join(" ".join(shlex.quote(a) if a != ">" else a for a in cmd)
+                                             for cmd in commands)})
+    return lines
+
+
+def _arpctl() -> list[str]:
+    return [sys.executable, "-m", "arpctl"]
+
+
+def run_cell(cell: Cell, threads: int) -> subprocess.Popen:
+    """Start a cell's training (and offline scoring) as a child process; its log goes to cell/log.txt."""
+    cell.folder.parent.mkdir(parents=True, exist_ok=True)
+    resume = ["--resume"] if (cell.folder / "config.json").is_file() else []
+    train = _arpctl() + cell.train_command()[1:] + ["--threads", str(threads)] + resume
+    script = [shlex.join(train)]
+    if cell.eval_command():
+        offline = cell.folder / OFFLINE
+        script.append(f"{shlex.join(_arpctl() + cell.eval_command()[1:])} > {shlex.quote(str(offline))}.tmp "
+                      f"&& mv {shlex.quote(str(offline))}.tmp {shlex.quote(str(offline))}")
+    log_path = cell.folder.parent / f".{cell.folder.name}.log"
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    with open(log_path, "ab") as log_file:
+        return subprocess.Popen(["bash", "-c", " && ".join(script)], stdout=log_file, stderr=subprocess.STDOUT,
+                                env=env)
+
+
+def run_cells(cells: list[Cell], jobs: int, progress: bool = True) -> list[str]:
+    """Run every unfinished cell, `jobs` at a time, owners before the cells that reuse their Stage I.
+
+    Returns the ids of the cells that failed (their logs are beside their folders).
+    """
+    cores = os.cpu_count() or 1
+    threads = max(1, cores // max(jobs, 1))
+    todo = [c for c in cells if not cell_finished(c)]
+    failed: list[str] = []
+    running: dict[str, tuple[Cell, subprocess.Popen]] = {}
+    done_ids = {c.id for c in cells if c not in todo}
+    owner_of = {c.id: next((o.id for o in cells if o.folder == c.tokenizer_from), None) for c in cells}
+    with Progress(len(cells), "ablation cells", unit="cell", enabled=progress) as bar:
+        bar.n = len(done_ids)
+        while todo or running:
+            ready = [c for c in todo if owner_of[c.id] is None or owner_of[c.id] in done_ids]
+            blocked = [c for c in todo if owner_of[c.id] in failed]
+            for cell in blocked:
+                todo.remove(cell)
+                failed.append(cell.id)
+            while ready and len(running) < jobs:
+                cell = ready.pop(0)
+                todo.remove(cell)
+                log.debug("starting %s", cell.id)
+                running[cell.id] = (cell, run_cell(cell, threads))
+            if not running:
+                continue
+            finished_id = _wait_any(running)
+            cell, proc = running.pop(finished_id)
+            if proc.returncode == 0 and cell_finished(cell):
+                done_ids.add(cell.id)
+            else:
+                failed.append(cell.id)
+                log.warning("ablation cell %s failed (exit %s); see %s", cell.id, proc.returncode,
+                            cell.folder.parent / f".{cell.folder.name}.log")
+            bar.update(1, failed=len(failed))
+    return failed
+
+
+def _wait_any(running: dict[str, tuple[Cell, subprocess.Popen]]) -> str:
+    import time
+
+    while True:
+        for cell_id, (_, proc) in running.items():
+            if proc.poll() is not None:
+                return cell_id
+        time.sleep(0.2)
+
+
+def table_of(plan: Plan, spec: AblationSpec, cells: list[Cell]):
+    from arpctl.tables import Column as TableColumn, table_for_spec
+
+    values: dict[tuple[str, str], list[float]] = {}
+    for cell in cells:
+        result = cell_result(cell)
+        if result is not None:
+            values.setdefault((cell.variant, cell.column.name), []).append(result)
+    offline = not all(c.simulator_task for c in plan.columns)
+    columns = [TableColumn(c.name, higher_is_better=not offline, unit="" if offline else "%") for c in plan.columns]
+    table = table_for_spec(spec, columns, values)
+    if offline:
+        table.caption = f"{spec.title}. Offline action error (L1, normalised units; lower is better)."
+    return table
+
+
+def load_plan(root: Path) -> Plan:
+    path = root / MANIFEST
+    if not path.is_file():
+        raise ArpctlError(f"{root}: not an ablation folder (no {MANIFEST})")
+    return Plan.from_dict(read_json(path))
+
+
+def save_plan(root: Path, plan: Plan) -> None:
+    path = root / MANIFEST
+    if path.is_file():
+        old = Plan.from_dict(read_json(path))
+        if old.to_dict() != plan.to_dict():
+            raise UsageError(f"{root}: holds an ablation with other options ({old.table}, {old.seeds} seeds, "
+                             f"budget {old.budget}); use another --out, or --force to start again")
+        return
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, plan.to_dict())
+
+
+def load_ablation(root: Path) -> tuple[Plan, AblationSpec, list[Cell]]:
+    plan = load_plan(root)
+    spec = load_spec(plan.table)
+    return plan, spec, build_cells(plan, spec, root)
+
+
+def describe_failures(failed: list[str]) -> str:
+    return f"{len(failed)} cell(s) failed: {', '.join(failed[:5])}" + (" ..." if len(failed) > 5 else "")
+
+
+def dump_plan(cells: list[Cell], stream=None) -> None:
+    stream = stream or sys.stdout
+    for line in plan_lines(cells):
+        stream.write(json.dumps(line) + "\n")

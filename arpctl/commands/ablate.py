@@ -1,0 +1,52 @@
+"""Run one of the paper's ablation grids over seeds and print its table.
+
+  arpctl ablate core --task button-press-topdown-v3 --seeds 3 --out ablations/core
+  arpctl ablate head --dataset data/mw-reach --seeds 3 --jobs 2 --out ablations/head
+  arpctl ablate quantizer --dataset data/libero-object --out abl/q      # offline metrics (no simulator)
+  arpctl ablate core --task reach-v3 --out abl/core --plan | jq -r .command   # for a scheduler
+  arpctl ablate table abl/core --format latex                         # reprint from finished cells
+
+Tables: core (alignment x IRH), quantizer (VQ, LFQ, Obs-Cond., FSQ), head (MLP, DDPM, flow, IRH),
+irh-steps (1, 2, 3, 5). Cells are normal run folders under --out/cells; finished cells are reused,
+so an interrupted ablation resumes where it stopped. Missing cells print as missing, never as zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "run a paper ablation grid (core, quantizer, head, irh-steps) and print its table"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("table", help="core | quantizer | head | irh-steps, or `table` to reprint a finished ablation")
+    p.add_argument("folder", nargs="?", help="with `table`: the ablation folder to reprint")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--dataset", nargs="+", help="dataset folder(s): one table column each")
+    src.add_argument("--task", nargs="+", help="Meta-World task(s): collect scripted demos, one column each")
+    p.add_argument("--out", help="the ablation folder (cells, data, table)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per cell [3]")
+    p.add_argument("--budget", choices=["small", "paper"], default="small",
+                   help="training epochs and evaluation protocol: small (minutes per cell) or paper [small]")
+    p.add_argument("--tokenizer-epochs", type=int, help="override the budget's Stage I epochs")
+    p.add_argument("--policy-epochs", type=int, help="override the budget's Stage II epochs")
+    p.add_argument("--eval-every", type=int, help="override the budget's evaluation interval (policy epochs)")
+    p.add_argument("--eval-episodes", type=int, help="override the budget's episodes per evaluation")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every cell")
+    p.add_argument("--episodes", type=int, default=10, help="with --task: scripted demos per task [10]")
+    p.add_argument("--image-size", type=int, default=128, help="with --task: camera resolution [128]")
+    p.add_argument("--offline", action="store_true",
+                   help="score offline (held-out action error) even where a simulator exists")
+    p.add_argument("--jobs", type=int, default=1, help="cells trained in parallel processes [1]")
+    p.add_argument("--plan", action="store_true",
+                   help="print one JSON line per cell (its exact commands) and run nothing")
+    p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown", help="[markdown]")
+    p.add_argument("--plot", action="store_true", help="training curves of every cell; for core also a t-SNE figure")
+    p.add_argument("--force", action="store_true", help="delete an existing --out and start again")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from arpctl.ablate_run import ablate_from_args
+
+    return ablate_from_args(args)

@@ -1,0 +1,83 @@
+"""`arpctl eval`: load a finished run, then roll it out in Meta-World or score it offline."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from arpctl.errors import ArpctlError, UsageError
+from arpctl.output import print_json, print_jsonl
+from arpctl.runs import read_run_config, stage_done
+
+log = logging.getLogger("arpctl")
+
+
+def load_finished_policy(run_dir: Path):
+    from arpctl.training import load_policy
+
+    cfg, meta, _ = read_run_config(run_dir)
+    if not stage_done(run_dir, "policy"):
+        raise ArpctlError(f"{run_dir}: the policy stage is not finished (train it, or --resume the run)")
+    return cfg, meta, load_policy(run_dir, cfg, meta)
+
+
+def evaluate_in_metaworld(args, run_dir: Path, cfg, meta, policy) -> int:
+    from arpctl.rollout import evaluate_policy, summarize
+    from arpctl.train_run import metaworld_env_factory
+
+    task = args.task or (meta.tasks[0] if len(meta.tasks) == 1 else None)
+    if task is None:
+        raise UsageError(f"--task: the run was trained on several tasks ({', '.join(meta.tasks)}); name one")
+    if not meta.cameras:
+        raise UsageError(f"{run_dir}: the run was trained without images; Meta-World evaluation needs them")
+    video_dir = None if args.video is None else Path(args.video or run_dir / "videos")
+    env = metaworld_env_factory(meta)(task)
+    try:
+        records = []
+        for record in evaluate_policy(policy, env, task, args.episodes, args.seed,
+                                      args.execute_steps or cfg.train.execute_steps, video_dir,
+                                      progress=not args.no_progress):
+            records.append(record)
+            print_jsonl(record)
+    finally:
+        env.close()
+    summary = {"summary": True, "run": str(run_dir), "task": task, "seed": args.seed, **summarize(records)}
+    print_jsonl(summary)
+    print(f"{task}: success {sum(r['success'] for r in records)}/{len(records)} "
+          f"({summary['success_rate']:.1%}), mean length {summary['mean_length']:.0f}", file=sys.stderr)
+    return 0
+
+
+def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
+    import numpy as np
+
+    from arpctl.data.reader import ChunkDataset
+    from arpctl.training import evaluate_in_batches, split_episodes
+
+    ds = ChunkDataset(args.dataset, horizon=cfg.tokenizer.horizon, history=cfg.train.history)
+    if ds.action_dim != meta.action_dim or list(ds.cameras) != list(meta.cameras):
+        raise ArpctlError(f"{args.dataset}: action dim {ds.action_dim} / cameras {list(ds.cameras)} do not match "
+                          f"the run's {meta.action_dim} / {meta.cameras}")
+    same_data = Path(args.dataset).resolve() == Path(cfg.dataset).resolve()
+    if same_data and not args.all_episodes:
+        split = split_episodes(ds, cfg.train.val_episodes)
+        ids, episodes = split.val, split.val_episodes
+        if not len(ids):
+            raise UsageError(f"{run_dir}: trained without held-out episodes (val_episodes=0); "
+                             "pass --all-episodes to score the training episodes")
+    else:
+        ids, episodes = np.arange(len(ds)), sorted(set(np.asarray(ds.episode_index_of_sample).tolist()))
+    metrics = evaluate_in_batches(policy.evaluate, ds, ids, 256)
+    print_json({"run": str(run_dir), "dataset": str(args.dataset), "episodes": episodes,
+                "samples": int(len(ids)), **metrics})
+    return 0
+
+
+def evaluate_run(args: argparse.Namespace) -> int:
+    run_dir = Path(args.run)
+    cfg, meta, policy = load_finished_policy(run_dir)
+    if args.dataset:
+        return evaluate_offline(args, run_dir, cfg, meta, policy)
+    return evaluate_in_metaworld(args, run_dir, cfg, meta, policy)

@@ -1,0 +1,224 @@
+"""The two trainable bundles: Stage I (`SkillModel`) and Stage II (`ARPPolicy`).
+
+Both see batches from `ChunkDataset.batch()` converted by `to_tensors`. Actions are normalised
+to [-1, 1] per dimension (dataset min/max), states to zero mean / unit std; the statistics live
+in the weights (`Normalizer` buffers), so a checkpoint is self-contained.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from arpctl.config import RunConfig
+from arpctl.data.meta import DatasetMeta
+from arpctl.heads import build_head
+from arpctl.models.alignment import Alignment
+from arpctl.models.observation import ObservationEncoder
+from arpctl.models.prior import SkillPrior
+from arpctl.models.tokenizer import SkillTokenizer
+
+
+class Normalizer(nn.Module):
+    def __init__(self, meta: DatasetMeta):
+        super().__init__()
+        low = torch.tensor(meta.action_low, dtype=torch.float32)
+        high = torch.tensor(meta.action_high, dtype=torch.float32)
+        # a constant action dimension would divide by zero: give it a unit range
+        span = torch.where(high - low > 1e-6, high - low, torch.ones_like(high))
+        self.register_buffer("action_center", (high + low) / 2)
+        self.register_buffer("action_half_span", span / 2)
+        self.register_buffer("state_mean", torch.tensor(meta.state_mean, dtype=torch.float32))
+        self.register_buffer("state_std", torch.tensor(meta.state_std, dtype=torch.float32).clamp_min(1e-3))
+
+    def actions(self, a: torch.Tensor) -> torch.Tensor:
+        return (a - self.action_center) / self.action_half_span
+
+    def unnormalize_actions(self, a: torch.Tensor) -> torch.Tensor:
+        return a * self.action_half_span + self.action_center
+
+    def states(self, s: torch.Tensor) -> torch.Tensor:
+        return (s - self.state_mean) / self.state_std if s.shape[-1] else s
+
+
+def to_tensors(batch: dict) -> dict:
+    """numpy batch from ChunkDataset.batch() -> torch tensors (images stay uint8)."""
+    out = {key: torch.from_numpy(np.ascontiguousarray(value)) for key, value in batch.items() if key != "images"}
+    out["images"] = {cam: torch.from_numpy(np.ascontiguousarray(v)) for cam, v in batch["images"].items()}
+    return out
+
+
+def _observation_encoder(cfg: RunConfig, meta: DatasetMeta) -> ObservationEncoder:
+    return ObservationEncoder(meta.cameras, tuple(meta.image_shape), meta.state_dim, cfg.train.history,
+                              cfg.vision, cfg.prior.dim)
+
+
+def _masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
+    weight = (~is_pad).unsqueeze(-1).to(pred.dtype)
+    return ((pred - target).abs() * weight).sum() / (weight.sum() * pred.shape[-1]).clamp_min(1.0)
+
+
+class SkillModel(nn.Module):
+    """Stage I: the tokenizer, plus the observation encoder when alignment or obs-cond needs it."""
+
+    def __init__(self, cfg: RunConfig, meta: DatasetMeta):
+        super().__init__()
+        self.cfg, self.meta = cfg, meta
+        self.normalizer = Normalizer(meta)
+        tok_cfg = copy.deepcopy(cfg.tokenizer)
+        tok_cfg.action_dim = meta.action_dim
+        self.obs_cond = tok_cfg.decoder == "obs-cond"
+        self.aligned = cfg.align.weight > 0
+        needs_obs = self.obs_cond or self.aligned
+        if needs_obs and not meta.cameras:
+            raise ValueError("alignment and the obs-cond decoder need a dataset with camera images")
+        tok_cfg.obs_dim = cfg.vision.visual_dim if self.obs_cond else 0
+        self.tokenizer = SkillTokenizer(tok_cfg, obs_dim=tok_cfg.obs_dim)
+        self.obs_encoder = _observation_encoder(cfg, meta) if needs_obs else None
+        self.alignment = None
+        if self.aligned:
+            with torch.no_grad():
+                latent = self.tokenizer.encode(torch.zeros(1, tok_cfg.horizon, meta.action_dim))
+            self.alignment = Alignment(latent[0].numel(), cfg.vision.visual_dim, cfg.align.proj_dim,
+                                       cfg.align.temperature)
+
+    def visual(self, batch: dict) -> torch.Tensor | None:
+        if self.obs_encoder is None:
+            return None
+        return self.obs_encoder(batch["images"], self.normalizer.states(batch["states"])).visual
+
+    def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        actions = self.normalizer.actions(batch["actions"])
+        visual = self.visual(batch)
+        out = self.tokenizer(actions, obs_emb=visual if self.obs_cond else None)
+        recon = _masked_l1(out.recon.float(), actions, batch["action_is_pad"])
+        loss = recon + out.quant.aux_loss
+        logs = {"recon_l1": recon.item(), "quant_aux": float(out.quant.aux_loss),
+                **{f"quant_{k}": v for k, v in out.quant.logs.items()}}
+        if self.alignment is not None:
+            align, align_logs = self.alignment(out.latent, visual)
+            loss = loss + self.cfg.align.weight * align
+            logs.update(align_logs)
+        return loss, logs
+
+    @torch.no_grad()
+    def evaluate(self, batch: dict) -> dict:
+        """Held-out metrics: reconstruction L1 against the mean-action baseline, codebook use, retrieval."""
+        actions = self.normalizer.actions(batch["actions"])
+        visual = self.visual(batch)
+        out = self.tokenizer(actions, obs_emb=visual if self.obs_cond else None)
+        valid = ~batch["action_is_pad"]
+        mean_action = actions[valid].mean(0)
+        logs = {"recon_l1": _masked_l1(out.recon.float(), actions, batch["action_is_pad"]).item(),
+                "mean_action_l1": _masked_l1(mean_action.expand_as(actions), actions, batch["action_is_pad"]).item(),
+                **{f"quant_{k}": v for k, v in out.quant.logs.items()}}
+        if self.alignment is not None:
+            logs.update(self.alignment(out.latent, visual)[1])
+        return logs
+
+
+class ARPPolicy(nn.Module):
+    """Stage II: context encoder + skill prior + refinement head over a frozen Stage I tokenizer."""
+
+    def __init__(self, cfg: RunConfig, meta: DatasetMeta, skill: SkillModel):
+        super().__init__()
+        self.cfg, self.meta = cfg, meta
+        self.normalizer = copy.deepcopy(skill.normalizer)
+        self.tokenizer = copy.deepcopy(skill.tokenizer).requires_grad_(False)
+        self.obs_cond = skill.obs_cond
+        # the obs-cond decoder keeps the Stage I encoder it was trained with, frozen
+        self.decoder_obs_encoder = (copy.deepcopy(skill.obs_encoder).requires_grad_(False)
+                                    if self.obs_cond else None)
+        self.obs_encoder = _observation_encoder(cfg, meta)
+        if skill.obs_encoder is not None:
+            # the (aligned) Stage I vision encoder is the one Stage II starts from
+            self.obs_encoder.load_state_dict(skill.obs_encoder.state_dict())
+        if cfg.train.freeze_vision:
+            self.obs_encoder.requires_grad_(False)
+        dim = cfg.prior.dim
+        self.task_embedding = nn.Embedding(max(len(meta.tasks), 1), dim)
+        with torch.no_grad():
+            n_ctx = 1 + self._obs_tokens(self._dummy_batch(1)).shape[1]
+        self.prior = SkillPrior(self.tokenizer.codebook_size, self.tokenizer.num_tokens, dim,
+                                cfg.prior.layers, cfg.prior.heads, n_ctx, dropout=cfg.prior.dropout)
+        self.head = build_head(cfg.head.name, dim, cfg.tokenizer.horizon, meta.action_dim, cfg.head)
+
+    def _dummy_batch(self, b: int) -> dict:
+        h = self.cfg.train.history
+        height, width = self.meta.image_shape if self.meta.cameras else (0, 0)
+        return {"images": {c: torch.zeros(b, h, height, width, 3, dtype=torch.uint8) for c in self.meta.cameras},
+                "states": torch.zeros(b, h, self.meta.state_dim),
+                "task_index": torch.zeros(b, dtype=torch.long)}
+
+    def _obs_tokens(self, batch: dict) -> torch.Tensor:
+        return self.obs_encoder(batch["images"], self.normalizer.states(batch["states"])).tokens
+
+    def context(self, batch: dict) -> torch.Tensor:
+        task = self.task_embedding(batch["task_index"]).unsqueeze(1)
+        return torch.cat([task, self._obs_tokens(batch).to(task.dtype)], dim=1)
+
+    def _decode(self, tokens: torch.Tensor, batch: dict) -> torch.Tensor:
+        obs_emb = None
+        if self.decoder_obs_encoder is not None:
+            obs_emb = self.decoder_obs_encoder(batch["images"], self.normalizer.states(batch["states"])).visual
+        return self.tokenizer.decode_indices(tokens, obs_emb=obs_emb).float()
+
+    def train(self, mode: bool = True) -> "ARPPolicy":
+        super().train(mode)
+        # frozen parts stay in eval mode (no dropout, no VQ codebook updates, no augmentation)
+        self.tokenizer.eval()
+        if self.decoder_obs_encoder is not None:
+            self.decoder_obs_encoder.eval()
+        return self
+
+    def loss(self, batch: dict, refine_weight: float) -> tuple[torch.Tensor, dict]:
+        actions = self.normalizer.actions(batch["actions"])
+        with torch.no_grad():
+            target_tokens = self.tokenizer.tokenize(actions)
+        logits, cond = self.prior(self.context(batch), target_tokens)
+        logits = logits.float()
+        ce = F.cross_entropy(logits.flatten(0, 1), target_tokens.flatten())
+        with torch.no_grad():
+            # a_base is decoded from the prior's own (teacher-forced) predictions, as at inference
+            predicted = logits.argmax(-1)
+            base = self._decode(predicted, batch)
+        residual = actions - base
+        refine, head_logs = self.head.loss(cond.float(), base, residual)
+        loss = ce + refine_weight * refine
+        logs = {"prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
+                "refine_loss": float(refine), "base_l1": _masked_l1(base, actions, batch["action_is_pad"]).item(),
+                **{f"head_{k}": v for k, v in head_logs.items()}}
+        return loss, logs
+
+    @torch.no_grad()
+    def predict(self, batch: dict, generator: torch.Generator | None = None, greedy: bool = False) -> dict:
+        """Sample token chunks, decode and refine; normalised units, for evaluation and acting."""
+        cfg = self.cfg.prior
+        context = self.context(batch)
+        temperature = cfg.temperature if cfg.top_k and not greedy else 0.0
+        tokens, cond = self.prior.generate(context, temperature=temperature, top_k=cfg.top_k or None,
+                                           generator=generator)
+        base = self._decode(tokens, batch)
+        refined = base + self.head.sample(cond.float(), base, generator=generator)
+        return {"tokens": tokens, "base": base, "refined": refined}
+
+    @torch.no_grad()
+    def act(self, batch: dict, generator: torch.Generator | None = None) -> np.ndarray:
+        """(B, H, action_dim) action chunks in the dataset's units."""
+        refined = self.predict(batch, generator)["refined"]
+        return self.normalizer.unnormalize_actions(refined).numpy()
+
+    @torch.no_grad()
+    def evaluate(self, batch: dict) -> dict:
+        """Offline metrics on held-out data: token accuracy, action error before/after refinement."""
+        actions = self.normalizer.actions(batch["actions"])
+        target = self.tokenizer.tokenize(actions)
+        pred = self.predict(batch, greedy=True)
+        is_pad = batch["action_is_pad"]
+        return {"token_acc": (pred["tokens"] == target).float().mean().item(),
+                "base_l1": _masked_l1(pred["base"], actions, is_pad).item(),
+                "refined_l1": _masked_l1(pred["refined"], actions, is_pad).item()}

@@ -1,0 +1,72 @@
+"""Run folders: their config, their stages' progress, their last metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from arpctl.checkpoint import stage_state
+from arpctl.config import RunConfig, from_dict
+from arpctl.errors import ArpctlError
+from arpctl.fsutil import read_json
+from arpctl.data.meta import DatasetMeta
+
+CONFIG = "config.json"
+STAGES = ("tokenizer", "policy")
+
+
+def is_run(path: Path) -> bool:
+    return (Path(path) / CONFIG).is_file()
+
+
+def read_run_config(run_dir: Path) -> tuple[RunConfig, DatasetMeta, dict]:
+    """(config, dataset meta, the whole config.json document) of a run folder."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise ArpctlError(f"{run_dir}: not an arpctl run (no {CONFIG})")
+    doc = read_json(path)
+    try:
+        cfg = from_dict(RunConfig, doc["config"])
+        meta = DatasetMeta(**doc["dataset_meta"])
+    except (KeyError, TypeError) as err:
+        raise ArpctlError(f"{path}: not an arpctl run config ({err})") from None
+    return cfg, meta, doc
+
+
+def stage_done(run_dir: Path, stage: str) -> bool:
+    state = stage_state(Path(run_dir) / stage)
+    return bool(state and state.get("done"))
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line cut by a crash mid-write
+    return records
+
+
+def describe_run(run_dir: Path) -> dict:
+    from arpctl.rollout import EVAL_FILE, top5_score
+
+    run_dir = Path(run_dir)
+    cfg, meta, doc = read_run_config(run_dir)
+    stages = {}
+    for stage in STAGES:
+        state = stage_state(run_dir / stage)
+        stages[stage] = ({"status": "not started"} if state is None else
+                         {"status": "done" if state.get("done") else "interrupted",
+                          "epoch": state["epoch"], "step": state["step"], "last_metrics": state.get("metrics", {})})
+    evals = read_jsonl(run_dir / EVAL_FILE)
+    return {"run": str(run_dir), "dataset": doc.get("dataset"), "arpctl_version": doc.get("arpctl_version"),
+            "config": doc["config"], "dataset_meta": {k: v for k, v in doc["dataset_meta"].items()
+                                                      if k in ("action_dim", "state_dim", "cameras", "image_shape",
+                                                               "tasks", "fps")},
+            "stages": stages,
+            "evaluations": {"count": len(evals),
+                            "last_success_rate": evals[-1]["success_rate"] if evals else None,
+                            "score_top5": top5_score([e["success_rate"] for e in evals]) if evals else None}}

@@ -1,0 +1,226 @@
+"""The one training loop, used by both stages: seeded, checkpointed every epoch, resumable exactly.
+
+Every random draw (batch order, augmentation, dropout, IRH noise) comes from torch's global RNG,
+whose state is saved with each epoch's checkpoint, so `--resume` ends with the same weights as an
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from arpctl.checkpoint import load_stage, save_stage, stage_state
+from arpctl.config import RunConfig
+from arpctl.fsutil import atomic_write_bytes
+from arpctl.data.meta import DatasetMeta
+from arpctl.models.policy import ARPPolicy, SkillModel, to_tensors
+from arpctl.progress import Progress
+from arpctl.schedules import cosine_lr, refine_weight
+
+log = logging.getLogger("arpctl")
+
+METRICS = "metrics.jsonl"
+
+
+@dataclass
+class Split:
+    train: np.ndarray          # sample ids
+    val: np.ndarray
+    train_episodes: list[int]
+    val_episodes: list[int]
+
+
+def split_episodes(ds, val_per_task: int) -> Split:
+    """Hold out the last `val_per_task` episodes of every task that has more than that many."""
+    episode_of_sample = np.asarray(ds.episode_index_of_sample)
+    episodes = sorted(set(episode_of_sample.tolist()))
+    first_sample = {e: int(np.argmax(episode_of_sample == e)) for e in episodes}
+    task_of = dict(zip(episodes, ds.batch(np.array([first_sample[e] for e in episodes]))["task_index"].tolist()))
+    val: list[int] = []
+    for task in sorted(set(task_of.values())):
+        mine = [e for e in episodes if task_of[e] == task]
+        if len(mine) > val_per_task:
+            val += mine[len(mine) - val_per_task:] if val_per_task else []
+    train = [e for e in episodes if e not in val]
+    return Split(ds.sample_ids(train), ds.sample_ids(val) if val else np.zeros(0, dtype=np.int64), train, val)
+
+
+def append_metrics(run_dir: Path, record: dict) -> None:
+    with open(run_dir / METRICS, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def truncate_metrics(run_dir: Path, stage: str, from_epoch: int) -> None:
+    """On resume, drop the records of epochs that will be trained again (and of later stages)."""
+    path = run_dir / METRICS
+    if not path.exists():
+        return
+    keep = []
+    order = {"tokenizer": 0, "policy": 1}
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        rec_stage = rec.get("stage", "")
+        if order.get(rec_stage, 0) < order[stage] or (rec_stage == stage and rec.get("epoch", 0) < from_epoch):
+            keep.append(line)
+    atomic_write_bytes(path, ("\n".join(keep) + "\n" if keep else "").encode())
+
+
+def _mean_logs(logs: list[dict]) -> dict:
+    keys = {k for entry in logs for k in entry}
+    return {k: float(np.mean([entry[k] for entry in logs if k in entry])) for k in sorted(keys)}
+
+
+def evaluate_in_batches(fn: Callable[[dict], dict], ds, sample_ids: np.ndarray, batch_size: int) -> dict:
+    logs = [fn(to_tensors(ds.batch(sample_ids[i:i + batch_size])))
+            for i in range(0, len(sample_ids), batch_size)]
+    return _mean_logs(logs) if logs else {}
+
+
+class StageTrainer:
+    """Runs one stage's epochs: batches, cosine LR, clipping, bf16 autocast, metrics, checkpoints."""
+
+    def __init__(self, run_dir: Path, stage: str, model: torch.nn.Module, cfg: RunConfig, ds, split: Split,
+                 epochs: int, lr: float, progress: bool = True):
+        self.run_dir, self.stage, self.model, self.cfg = run_dir, stage, model, cfg
+        self.ds, self.split, self.epochs, self.lr = ds, split, epochs, lr
+        self.progress = progress
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(self.params, lr=lr, weight_decay=cfg.train.weight_decay)
+        self.folder = run_dir / stage
+        n = len(split.train)
+        if n == 0:
+            raise ValueError("no training samples")
+        self.batch_size = min(cfg.train.batch_size, n)
+        self.steps_per_epoch = cfg.train.steps_per_epoch or max(1, n // self.batch_size)
+        self.total_steps = self.steps_per_epoch * epochs
+
+    def _batches(self):
+        """Sample ids for one epoch: a fresh permutation (repeated if steps_per_epoch asks for more)."""
+        n = len(self.split.train)
+        needed = self.steps_per_epoch * self.batch_size
+        order = torch.cat([torch.randperm(n) for _ in range(math.ceil(needed / n))])[:needed].numpy()
+        for i in range(self.steps_per_epoch):
+            yield self.split.train[order[i * self.batch_size:(i + 1) * self.batch_size]]
+
+    def run(self, step_loss: Callable[[dict, int], tuple[torch.Tensor, dict]],
+            validate: Callable[[int], dict], after_epoch: Callable[[int], dict] | None = None) -> dict:
+        start_epoch, step = 0, 0
+        state = stage_state(self.folder)
+        if state is not None:
+            state = load_stage(self.folder, self.model, self.optimizer)
+            start_epoch, step = state["epoch"], state["step"]
+            if state.get("done"):
+                return state
+            log.info("%s: resuming %s at epoch %d/%d", self.run_dir, self.stage, start_epoch, self.epochs)
+            truncate_metrics(self.run_dir, self.stage, start_epoch)
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.train.bf16)
+        min_lr = self.lr * self.cfg.train.min_lr_ratio
+        bar = Progress(self.total_steps, f"{self.stage}", unit="step", enabled=self.progress)
+        bar.n = step
+        record: dict = {}
+        with bar:
+            for epoch in range(start_epoch, self.epochs):
+                t0 = time.monotonic()
+                self.model.train()
+                logs = []
+                for ids in self._batches():
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = cosine_lr(step, self.total_steps, self.lr, min_lr)
+                    batch = to_tensors(self.ds.batch(ids))
+                    with autocast:
+                        loss, entry = step_loss(batch, epoch)
+                    if not torch.isfinite(loss):
+                        raise FloatingPointError(f"{self.stage}: loss became {loss.item()} at step {step}")
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    if self.cfg.train.grad_clip > 0:
+                        torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
+                    self.optimizer.step()
+                    step += 1
+                    entry["loss"] = loss.item()
+                    logs.append(entry)
+                    bar.update(1, epoch=epoch + 1, loss=entry["loss"])
+                self.model.eval()
+                record = {"stage": self.stage, "epoch": epoch + 1, "step": step,
+                          "time_s": round(time.monotonic() - t0, 3), "lr": self.optimizer.param_groups[0]["lr"],
+                          **{f"train/{k}": v for k, v in _mean_logs(logs).items()},
+                          **{f"val/{k}": v for k, v in validate(epoch).items()}}
+                if after_epoch is not None:
+                    record.update(after_epoch(epoch))
+                append_metrics(self.run_dir, record)
+                bar.set(**{k.split("/")[-1]: v for k, v in record.items() if k in self._shown})
+                save_stage(self.folder, self.model, self.optimizer,
+                           {"epoch": epoch + 1, "step": step, "done": epoch + 1 == self.epochs,
+                            "metrics": record})
+        return {"epoch": self.epochs, "step": step, "done": True, "metrics": record}
+
+    _shown = ("val/recon_l1", "train/recon_l1", "train/retrieval_top1", "train/token_acc", "val/token_acc",
+              "success_rate")
+
+
+def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split,
+                    progress: bool = True) -> SkillModel:
+    torch.manual_seed(cfg.train.seed)
+    model = SkillModel(cfg, meta)
+    trainer = StageTrainer(run_dir, "tokenizer", model, cfg, ds, split, cfg.train.tokenizer_epochs,
+                           cfg.train.lr, progress)
+
+    def validate(epoch: int) -> dict:
+        ids = split.val if len(split.val) else split.train[:: max(1, len(split.train) // 512)]
+        return evaluate_in_batches(model.evaluate, ds, ids, 256)
+
+    trainer.run(lambda batch, epoch: model.loss(batch), validate)
+    return model
+
+
+def load_tokenizer(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> SkillModel:
+    model = SkillModel(cfg, meta)
+    load_stage(run_dir / "tokenizer", model, None)
+    return model.eval()
+
+
+def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split, skill: SkillModel,
+                 evaluator=None, progress: bool = True) -> ARPPolicy:
+    # a seed of its own, so Stage II is the same whether Stage I ran in this process or not
+    torch.manual_seed(cfg.train.seed + 1)
+    policy = ARPPolicy(cfg, meta, skill)
+    trainer = StageTrainer(run_dir, "policy", policy, cfg, ds, split, cfg.train.policy_epochs,
+                           cfg.train.policy_lr, progress)
+    head = cfg.head
+
+    def step_loss(batch: dict, epoch: int):
+        loss, logs = policy.loss(batch, refine_weight(epoch, head.lambda_k, head.lambda_t0))
+        logs["lambda"] = refine_weight(epoch, head.lambda_k, head.lambda_t0)
+        return loss, logs
+
+    def validate(epoch: int) -> dict:
+        if not len(split.val):
+            return {}
+        return evaluate_in_batches(policy.evaluate, ds, split.val, 256)
+
+    def after_epoch(epoch: int) -> dict:
+        if evaluator is None or not evaluator.due(epoch + 1, cfg.train.policy_epochs):
+            return {}
+        return evaluator.evaluate(policy, epoch + 1)
+
+    trainer.run(step_loss, validate, after_epoch)
+    return policy
+
+
+def load_policy(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> ARPPolicy:
+    skill = SkillModel(cfg, meta)
+    policy = ARPPolicy(cfg, meta, skill)
+    load_stage(run_dir / "policy", policy, None)
+    return policy.eval()
