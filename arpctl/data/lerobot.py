@@ -1,0 +1,284 @@
+"""Write episodes as a LeRobotDataset v3.0 folder (the layout lerobot 0.4.x reads).
+
+All episodes go, in order, into one data parquet file and one mp4 per camera; each episode's
+rows are `dataset_from_index..dataset_to_index` and its video span `from_timestamp..to_timestamp`.
+Episodes are consumed one at a time: only the low-dimensional columns are kept in memory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from arpctl import __version__
+from arpctl.data.episode import ACTION, IMAGE_PREFIX, STATE, Episode
+from arpctl.data.stats import ImageStats, to_json, vector_stats
+from arpctl.data.video import VideoWriter
+from arpctl.errors import DataError
+from arpctl.fsutil import atomic_dir, atomic_write_json
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
+TASKS_PATH = "meta/tasks.parquet"
+PROVENANCE_PATH = "meta/arpctl_provenance.json"
+
+# The per-frame columns LeRobot adds to every dataset.
+DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+
+
+def write_dataset(episodes: Iterable[Episode], out: str | os.PathLike, *, fps: float,
+                  robot_type: str, provenance: dict, force: bool = False) -> dict:
+    """Stream `episodes` into a v3.0 dataset at `out`; nothing appears at `out` unless complete.
+
+    Returns a summary: out, episodes, frames, tasks, cameras, fps, bytes.
+    Raises DataError naming the episode and field on NaN/inf or inconsistent shapes.
+    """
+    out = Path(out)
+    with atomic_dir(out, force=force) as tmp:
+        writer = _Writer(tmp, fps, robot_type)
+        try:
+            for episode in episodes:
+                writer.add(episode)
+            summary = writer.finish(provenance)
+        except BaseException:
+            writer.abort()
+            raise
+    return {"out": str(out), **summary}
+
+
+def _names(names: list[str] | None, dim: int, prefix: str) -> list[str]:
+    return list(names) if names and len(names) == dim else [f"{prefix}_{i}" for i in range(dim)]
+
+
+class _Writer:
+    def __init__(self, root: Path, fps: float, robot_type: str):
+        self.root, self.fps, self.robot_type = root, float(fps), robot_type
+        self.videos: dict[str, VideoWriter] = {}
+        self.image_stats: dict[str, ImageStats] = {}
+        self.features: dict[str, dict] | None = None
+        self.tasks: dict[str, int] = {}
+        self.columns: dict[str, list[np.ndarray]] = {k: [] for k in
+                                                     (ACTION, STATE, *DEFAULT_FEATURES)}
+        self.episode_rows: list[dict] = []
+        self.frames = 0
+        self.sources: list[str] = []
+        self.videos_closed = False
+
+    # -- per episode ---------------------------------------------------------------------------
+    def add(self, ep: Episode) -> None:
+        index = len(self.episode_rows)
+        label = f"episode {index}" + (f" ({ep.source})" if ep.source else "")
+        self._check(ep, label)
+        if self.features is None:
+            self._start(ep)
+        T = ep.length
+        task_index = self.tasks.setdefault(ep.task, len(self.tasks))
+        frame_index = np.arange(T, dtype=np.int64)
+        cols = {
+            ACTION: ep.actions,
+            STATE: ep.states,
+            "timestamp": (frame_index / self.fps).astype(np.float32),
+            "frame_index": frame_index,
+            "episode_index": np.full(T, index, dtype=np.int64),
+            "index": self.frames + frame_index,
+            "task_index": np.full(T, task_index, dtype=np.int64),
+        }
+        row = {
+            "episode_index": index,
+            "tasks": [ep.task],
+            "length": T,
+            "data/chunk_index": 0,
+            "data/file_index": 0,
+            "dataset_from_index": self.frames,
+            "dataset_to_index": self.frames + T,
+        }
+        for camera, frames in ep.images.items():
+            key = IMAGE_PREFIX + camera
+            row[f"videos/{key}/chunk_index"] = 0
+            row[f"videos/{key}/file_index"] = 0
+            row[f"videos/{key}/from_timestamp"] = self.frames / self.fps
+            row[f"videos/{key}/to_timestamp"] = (self.frames + T) / self.fps
+            self.videos[key].write(frames)
+            ep_image_stats = ImageStats()
+            ep_image_stats.update(frames)
+            self.image_stats[key].merge(ep_image_stats)
+            row.update(_flat_stats(key, ep_image_stats.result()))
+        for key, values in cols.items():
+            self.columns[key].append(values)
+            row.update(_flat_stats(key, vector_stats(values)))
+        row["meta/episodes/chunk_index"] = 0
+        row["meta/episodes/file_index"] = 0
+        self.episode_rows.append(row)
+        self.frames += T
+        if ep.source:
+            self.sources.append(ep.source)
+
+    def _check(self, ep: Episode, label: str) -> None:
+        T = ep.length
+        if T == 0:
+            raise DataError(f"{label}: has no frames")
+        if ep.states.shape[0] != T:
+            raise DataError(f"{label}: observation.state has {ep.states.shape[0]} frames, "
+                            f"action has {T}")
+        for field, values in ((ACTION, ep.actions), (STATE, ep.states)):
+            bad = ~np.isfinite(values)
+            if bad.any():
+                frame = int(np.argwhere(bad)[0][0])
+                raise DataError(f"{label}: {field} has NaN/inf (first at frame {frame})")
+        for camera, frames in ep.images.items():
+            if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+                raise DataError(f"{label}: {IMAGE_PREFIX}{camera} must be (T, h, w, 3) uint8, "
+                                f"got {frames.dtype} {frames.shape}")
+            if frames.shape[0] != T:
+                raise DataError(f"{label}: {IMAGE_PREFIX}{camera} has {frames.shape[0]} frames, "
+                                f"action has {T}")
+        if self.features is None:
+            return
+        expected = {ACTION: self.features[ACTION]["shape"][0], STATE: self.features[STATE]["shape"][0]}
+        for field, values in ((ACTION, ep.actions), (STATE, ep.states)):
+            if values.shape[1] != expected[field]:
+                raise DataError(f"{label}: {field} has dim {values.shape[1]}, "
+                                f"earlier episodes have {expected[field]}")
+        cameras = sorted(IMAGE_PREFIX + c for c in ep.images)
+        if cameras != sorted(self.videos):
+            raise DataError(f"{label}: cameras {cameras} differ from earlier episodes' "
+                            f"{sorted(self.videos)}")
+        for camera, frames in ep.images.items():
+            shape = list(frames.shape[1:])
+            if shape != self.features[IMAGE_PREFIX + camera]["shape"]:
+                raise DataError(f"{label}: {IMAGE_PREFIX}{camera} frames are {shape}, earlier "
+                                f"episodes' {self.features[IMAGE_PREFIX + camera]['shape']}")
+
+    def _start(self, ep: Episode) -> None:
+        self.features = {
+            ACTION: {"dtype": "float32", "shape": [ep.actions.shape[1]],
+                     "names": _names(ep.action_names, ep.actions.shape[1], "action")},
+            STATE: {"dtype": "float32", "shape": [ep.states.shape[1]],
+                    "names": _names(ep.state_names, ep.states.shape[1], "state")},
+        }
+        for camera, frames in ep.images.items():
+            key = IMAGE_PREFIX + camera
+            h, w = frames.shape[1:3]
+            self.features[key] = {"dtype": "video", "shape": [h, w, 3],
+                                  "names": ["height", "width", "channels"], "info": None}
+            path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
+            self.videos[key] = VideoWriter(path, self.fps, width=w, height=h)
+            self.image_stats[key] = ImageStats()
+        self.features.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
+
+    # -- at the end ----------------------------------------------------------------------------
+    def finish(self, provenance: dict) -> dict:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not self.episode_rows:
+            raise DataError("no episodes to write")
+        for key, video in self.videos.items():
+            self.features[key]["info"] = video.close()
+        self.videos_closed = True
+
+        data = {k: np.concatenate(v) for k, v in self.columns.items()}
+        arrays = {}
+        for key, values in data.items():
+            if values.ndim == 2:
+                flat = pa.array(values.astype(np.float32).reshape(-1))
+                arrays[key] = pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
+            else:
+                arrays[key] = pa.array(values)
+        data_path = self.root / DATA_PATH.format(chunk_index=0, file_index=0)
+        data_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(arrays), data_path, compression="snappy")
+
+        episodes_path = self.root / EPISODES_PATH
+        episodes_path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(self.episode_rows), episodes_path)
+        _write_tasks(self.root / TASKS_PATH, list(self.tasks))
+
+        stats = {key: vector_stats(values) for key, values in data.items()}
+        stats.update({key: s.result() for key, s in self.image_stats.items()})
+        atomic_write_json(self.root / "meta/stats.json", to_json(stats))
+
+        n = len(self.episode_rows)
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": self.robot_type,
+            "total_episodes": n,
+            "total_frames": self.frames,
+            "total_tasks": len(self.tasks),
+            "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
+            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+            "fps": int(self.fps) if self.fps.is_integer() else self.fps,
+            "splits": {"train": f"0:{n}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if self.videos else None,
+            "features": self.features,
+        }
+        atomic_write_json(self.root / "meta/info.json", info)
+        atomic_write_json(self.root / PROVENANCE_PATH, {
+            **provenance,
+            "sources": sorted(set(self.sources)),
+            "arpctl_version": __version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        })
+        size = sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
+        return {
+            "episodes": n,
+            "frames": self.frames,
+            "tasks": list(self.tasks),
+            "cameras": [k[len(IMAGE_PREFIX):] for k in self.videos],
+            "fps": info["fps"],
+            "bytes": size,
+        }
+
+    def abort(self) -> None:
+        if not self.videos_closed:
+            for video in self.videos.values():
+                video.abort()
+
+
+def _flat_stats(key: str, stats: dict[str, np.ndarray]) -> dict:
+    return {f"stats/{key}/{name}": np.asarray(v).tolist() for name, v in stats.items()}
+
+
+def _write_tasks(path: Path, tasks: list[str]) -> None:
+    """meta/tasks.parquet as pandas writes it: task strings as the index, a task_index column.
+
+    The pandas metadata makes `pd.read_parquet` (what lerobot calls) restore the index.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "task": pa.array(tasks, pa.string())})
+    table = table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+    pq.write_table(table, path)

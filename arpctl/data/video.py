@@ -1,0 +1,98 @@
+"""MP4 (H.264) writing and whole-file decoding with PyAV.
+
+Frame n is presented at n / fps (constant frame rate), so a decoded frame maps back to its row
+by its timestamp, as LeRobot's own decoder does.
+"""
+
+from __future__ import annotations
+
+import os
+from fractions import Fraction
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from arpctl.errors import DataError
+
+CODEC = "libx264"
+PIX_FMT = "yuv420p"
+# Small GOP: random access (LeRobot decodes a few frames per sample) stays cheap.
+# crf 20 keeps 128x128 renders within a few grey levels of the original.
+ENCODER_OPTIONS = {"crf": "20", "g": "2", "preset": "veryfast", "bf": "0"}
+
+
+def _rate(fps: float) -> Fraction:
+    return Fraction(fps).limit_denominator(1001)
+
+
+class VideoWriter:
+    """Append RGB frames to one mp4; `close()` returns LeRobot's `info` block for the feature."""
+
+    def __init__(self, path: str | os.PathLike, fps: float, width: int, height: int):
+        import av  # heavy; only when writing
+
+        if width % 2 or height % 2:
+            raise DataError(f"{path}: image size {height}x{width} must be even for {PIX_FMT} video")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fps, self.width, self.height = fps, width, height
+        self.frames = 0
+        self._av = av
+        self._container = av.open(str(self.path), mode="w")
+        self._stream = self._container.add_stream(CODEC, rate=_rate(fps), options=ENCODER_OPTIONS)
+        self._stream.width, self._stream.height, self._stream.pix_fmt = width, height, PIX_FMT
+
+    def write(self, frames: np.ndarray) -> None:
+        """`frames (T, height, width, 3) uint8`."""
+        for image in frames:
+            frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            self.frames += 1
+            for packet in self._stream.encode(frame):
+                self._container.mux(packet)
+
+    def close(self) -> dict:
+        for packet in self._stream.encode():
+            self._container.mux(packet)
+        self._container.close()
+        return {
+            "video.height": self.height,
+            "video.width": self.width,
+            "video.codec": "h264",
+            "video.pix_fmt": PIX_FMT,
+            "video.is_depth_map": False,
+            "video.fps": self.fps,
+            "video.channels": 3,
+            "has_audio": False,
+        }
+
+    def abort(self) -> None:
+        try:
+            self._container.close()
+        except Exception:  # noqa: BLE001 - already failing; the folder is removed anyway
+            pass
+
+
+def decode_video(path: str | os.PathLike, fps: float,
+                 place: Callable[[float, np.ndarray], None]) -> int:
+    """Decode every frame of `path` in order, calling `place(timestamp_s, rgb (h, w, 3))`.
+
+    Returns the number of frames decoded.
+    """
+    import av
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: video file missing")
+    count = 0
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            for frame in container.decode(stream):
+                t = float(frame.pts * stream.time_base) if frame.pts is not None else count / fps
+                place(t, frame.to_ndarray(format="rgb24"))
+                count += 1
+    except av.error.FFmpegError as err:
+        raise DataError(f"{path}: cannot decode video ({err})") from None
+    return count
