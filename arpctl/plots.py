@@ -1,8 +1,9 @@
 """Pictures: training curves of one or more runs, and the t-SNE of aligned embeddings (paper Fig. 5).
 
 matplotlib and scikit-learn are imported inside the functions (the CLI stays fast); figures are
-drawn on an Agg canvas without pyplot, so no global backend is touched, and PNGs are written
-atomically.
+drawn on an Agg canvas without pyplot, so no global backend is touched. A PNG is a derived picture
+(training redraws curves.png as it resumes): it is replaced atomically, never left half-written;
+a command that takes a user's output path checks --force (fsutil.check_output_free) itself.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from arpctl.errors import ArpctlError, UsageError
-from arpctl.fsutil import atomic_write_bytes, check_output_free
+from arpctl.fsutil import atomic_write_bytes
 
 log = logging.getLogger("arpctl")
 
@@ -74,7 +75,7 @@ def _is_number(value) -> bool:
 
 
 def plot_training_curves(runs: Mapping[str, str | Path] | str | Path, out_png: str | Path,
-                         keys: Sequence[str] | None = None, force: bool = False) -> list[str]:
+                         keys: Sequence[str] | None = None) -> list[str]:
     """A small-multiples grid, one panel per (stage, metric), one line per run; returns the panel titles.
 
     `runs` is {label: run folder} or one run folder (its curves.png). A run without metrics is
@@ -82,8 +83,6 @@ def plot_training_curves(runs: Mapping[str, str | Path] | str | Path, out_png: s
     """
     from matplotlib.ticker import MaxNLocator
 
-    out_png = Path(out_png)
-    check_output_free(out_png, force)
     if isinstance(runs, (str, Path)):
         runs = {Path(runs).name: runs}
     per_run: dict[str, Curves] = {}
@@ -113,10 +112,14 @@ def plot_training_curves(runs: Mapping[str, str | Path] | str | Path, out_png: s
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
+    top = None
     if len(per_run) > 1:
-        handles, labels = axes[0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 4), fontsize=8, frameon=False)
-    _save(fig, out_png, top=0.92 if len(per_run) > 1 else None)
+        ncol = min(len(per_run), 4)
+        handles = {h.get_label(): h for ax in axes for h in ax.lines}  # every run, even one absent from panel 1
+        fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=ncol, fontsize=8, frameon=False)
+        legend_inches = 0.1 + 0.2 * math.ceil(len(handles) / ncol)
+        top = 1 - legend_inches / fig.get_figheight()
+    _save(fig, out_png, top=top)
     return titles
 
 
@@ -128,7 +131,7 @@ def _panel_order(panel: tuple[str, str]) -> tuple:
 
 
 def plot_alignment_tsne(pairs: Mapping[str, tuple[np.ndarray, np.ndarray]], out_png: str | Path,
-                        seed: int = 0, force: bool = False) -> dict[str, float]:
+                        seed: int = 0) -> dict[str, float]:
     """Paper Fig. 5: per label, a joint t-SNE of paired visual embeddings and action latents.
 
     `pairs[label] = (visual (n, d), action_latent (n, d))`, row i of both from the same sample,
@@ -141,8 +144,6 @@ def plot_alignment_tsne(pairs: Mapping[str, tuple[np.ndarray, np.ndarray]], out_
     from matplotlib.collections import LineCollection
     from sklearn.manifold import TSNE
 
-    out_png = Path(out_png)
-    check_output_free(out_png, force)
     if not pairs:
         raise UsageError("t-SNE: expected at least one (visual, action latent) pair set")
     fig, axes = _grid(len(pairs), ncols_max=len(pairs), panel=(4.5, 4.2))
@@ -202,7 +203,7 @@ def _grid(n: int, ncols_max: int = 4, panel: tuple[float, float] = (3.6, 2.6)):
     return fig, axes[:n]
 
 
-def _save(fig, out_png: Path, top: float | None = None) -> None:
+def _save(fig, out_png: str | Path, top: float | None = None) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)

@@ -85,15 +85,16 @@ def test_runs_without_metrics_are_skipped_then_an_error(tmp_path, caplog):
     assert not (tmp_path / "d.png").exists()
 
 
-def test_existing_png_needs_force(tmp_path):
+def test_redraw_replaces_the_png_and_a_failure_keeps_the_old_one(tmp_path):
     run = _write_run(tmp_path / "run")
     out = tmp_path / "curves.png"
     out.write_bytes(b"old")
-    with pytest.raises(ArpctlError, match="already exists"):
-        plot_training_curves(run, out)
+    with pytest.raises(ArpctlError):
+        plot_training_curves({"missing": tmp_path / "nothing"}, out)
     assert out.read_bytes() == b"old"
-    plot_training_curves(run, out, force=True)
+    plot_training_curves(run, out)
     _assert_png(out)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
 def test_pairing_ratio_by_hand():
