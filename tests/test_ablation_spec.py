@@ -119,3 +119,22 @@ def test_minimal_spec_in_a_file(tmp_path):
 def test_bad_specs_name_the_field(tmp_path, text, message):
     with pytest.raises(UsageError, match=message):
         load_spec(_write(tmp_path, text))
+
+
+def test_every_variant_parses_as_train_flags():
+    import argparse
+
+    from arpctl.commands import train
+
+    parser = argparse.ArgumentParser()
+    train.add_arguments(parser)
+    parsed = {(name, v.name): parser.parse_args(["data/x", "--out", "runs/x", *v.args])
+              for name in list_specs() for v in load_spec(name).variants}
+    for v in load_spec("core").variants:
+        args = parsed["core", v.name]
+        assert (args.align_weight == 0.0) != v.markers["Align"]
+        assert (args.head == "none") != v.markers["IRH"]
+    obs = parsed["quantizer", "obs-cond"]
+    assert (obs.quantizer, obs.decoder, obs.align_weight) == ("fsq", "obs-cond", 0.0)
+    assert [parsed["irh-steps", f"steps-{k}"].irh_steps for k in (1, 2, 3, 5)] == [1, 2, 3, 5]
+    assert [parsed["head", h].head for h in ("mlp", "ddpm", "flow", "irh")] == ["mlp", "ddpm", "flow", "irh"]
