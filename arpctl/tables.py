@@ -200,12 +200,11 @@ def _cell_parts(cell: Cell, col: Column) -> tuple[str, str] | None:
 def _markdown(table: AblationTable) -> str:
     cells = table.cells()
     cols = table.display_columns
-    esc = lambda s: s.replace("|", "\\|")  # noqa: E731
     header = ["Variant", *table.marker_columns, *[c.name for c in cols]]
     align = [":--"] + [":-:"] * len(table.marker_columns) + ["--:"] * len(cols)
-    lines = [f"**{table.title}**", "", _md_row(map(esc, header)), _md_row(align)]
+    lines = [f"**{table.title}**", "", _md_row(map(_md_escape, header)), _md_row(align)]
     for row in table.rows:
-        out = [esc(row)] + ["✓" if table.markers[row][m] else "×" for m in table.marker_columns]
+        out = [_md_escape(row)] + ["✓" if table.markers[row][m] else "×" for m in table.marker_columns]
         for col in cols:
             cell = cells[row, col.name]
             parts = _cell_parts(cell, col)
@@ -219,6 +218,10 @@ def _markdown(table: AblationTable) -> str:
     if table.caption:
         lines += ["", table.caption]
     return "\n".join(lines) + "\n"
+
+
+def _md_escape(text: str) -> str:
+    return text.replace("|", "\\|")
 
 
 def _md_row(cells) -> str:
@@ -287,7 +290,7 @@ def _latex(table: AblationTable) -> str:
         rf"\caption{{{latex_escape(table.caption or table.title)}}}",
     ]
     if table.label:
-        lines.append(rf"\label{{{latex_escape(table.label)}}}")
+        lines.append(rf"\label{{{table.label}}}")  # a key, not text: \label{a_b} is valid
     lines += [rf"\begin{{tabular}}{{{spec}}}", r"\toprule",
               " & ".join(latex_escape(h) for h in header) + r" \\", r"\midrule"]
     for row in table.rows:
