@@ -1,0 +1,124 @@
+"""A small from-scratch CNN for camera images, and the training-time image augmentation.
+
+Images come in as the dataset and the environments store them: uint8, channel-last (B, H, W, 3).
+They are converted and normalised inside, so callers never preprocess.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from arpctl.config import VisionConfig
+from arpctl.errors import UsageError
+
+
+def to_float_image(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
+    if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise UsageError(f"images: expected uint8 (B, H, W, 3), got {images.dtype} {tuple(images.shape)}")
+    return images.permute(0, 3, 1, 2).float().div_(255.0)
+
+
+class ImageAugmentation(nn.Module):
+    """Random shift (replicate-pad + random crop, DrQ) and brightness/contrast jitter, per image.
+
+    Active only in training mode; draws from torch's global RNG, so a seed makes it repeatable.
+    `shift_pixels` is given for 128-pixel images and scaled to the actual size.
+    """
+
+    def __init__(self, image_size: tuple[int, int], shift_pixels: int, color_jitter: float):
+        super().__init__()
+        self.pad = round(shift_pixels * min(image_size) / 128) if shift_pixels > 0 else 0
+        if shift_pixels > 0:
+            self.pad = max(self.pad, 1)
+        self.color_jitter = color_jitter
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """float (B, 3, H, W) in [0, 1] -> same shape."""
+        if not self.training:
+            return x
+        if self.pad:
+            x = self._shift(x)
+        if self.color_jitter > 0:
+            x = self._jitter(x)
+        return x
+
+    def _shift(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = x.shape
+        padded = F.pad(x, (self.pad,) * 4, mode="replicate")
+        dy = torch.randint(0, 2 * self.pad + 1, (b, 1, 1), device=x.device)
+        dx = torch.randint(0, 2 * self.pad + 1, (b, 1, 1), device=x.device)
+        rows = torch.arange(h, device=x.device)[None, :, None] + dy
+        cols = torch.arange(w, device=x.device)[None, None, :] + dx
+        batch = torch.arange(b, device=x.device)[:, None, None]
+        return padded.permute(0, 2, 3, 1)[batch, rows, cols].permute(0, 3, 1, 2)
+
+    def _jitter(self, x: torch.Tensor) -> torch.Tensor:
+        b = x.shape[0]
+        j = self.color_jitter
+        brightness = torch.empty(b, 1, 1, 1, device=x.device).uniform_(1 - j, 1 + j)
+        contrast = torch.empty(b, 1, 1, 1, device=x.device).uniform_(1 - j, 1 + j)
+        x = x * brightness
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        return ((x - mean) * contrast + mean).clamp(0.0, 1.0)
+
+
+def group_norm(channels: int) -> nn.GroupNorm:
+    groups = next(g for g in (8, 4, 2, 1) if channels % g == 0)
+    return nn.GroupNorm(groups, channels)
+
+
+class ConvStage(nn.Module):
+    """Stride-2 conv, then a residual 3x3 conv at the new resolution (GroupNorm + Mish each)."""
+
+    def __init__(self, in_ch: int, out_ch: int):
+        super().__init__()
+        self.down = nn.Sequential(nn.Conv2d(in_ch, out_ch, 3, stride=2, padding=1), group_norm(out_ch), nn.Mish())
+        self.res = nn.Sequential(nn.Conv2d(out_ch, out_ch, 3, padding=1), group_norm(out_ch), nn.Mish())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.down(x)
+        return x + self.res(x)
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, C, H, W) -> (B, 2C): the expected (x, y) in [-1, 1] of each channel's softmax over pixels.
+
+    Keypoints keep where things are (a goal dot, the gripper), which global pooling throws away.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        attn = torch.softmax(x.reshape(b, c, h * w).float(), dim=-1).view(b, c, h, w)
+        ys = torch.linspace(-1, 1, h, device=x.device)
+        xs = torch.linspace(-1, 1, w, device=x.device)
+        return torch.cat([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], dim=1)
+
+
+class VisionEncoder(nn.Module):
+    """uint8 (B, H, W, 3) -> (B, cfg.visual_dim). Augments only in training mode."""
+
+    def __init__(self, cfg: VisionConfig, image_size: tuple[int, int]):
+        super().__init__()
+        if not cfg.channels:
+            raise UsageError("vision.channels: expected at least one conv stage")
+        self.image_size = tuple(image_size)
+        self.visual_dim = cfg.visual_dim
+        self.augment = ImageAugmentation(self.image_size, cfg.shift_pixels, cfg.color_jitter)
+        chans = (3,) + tuple(cfg.channels)
+        self.stages = nn.Sequential(*[ConvStage(a, b) for a, b in zip(chans[:-1], chans[1:])])
+        self.keypoints = SpatialSoftmax()
+        # keypoints (where) + global average (what) of the last feature map
+        self.out = nn.Linear(3 * chans[-1], cfg.visual_dim)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = to_float_image(images)
+        if tuple(x.shape[2:]) != self.image_size:
+            raise UsageError(f"images: expected {self.image_size[0]}x{self.image_size[1]} pixels, "
+                             f"got {x.shape[2]}x{x.shape[3]}")
+        x = (self.augment(x) - 0.5) / 0.5
+        features = self.stages(x)
+        pooled = torch.cat([self.keypoints(features), features.float().mean(dim=(2, 3))], dim=1)
+        return self.out(pooled)
