@@ -160,7 +160,7 @@ class StageTrainer:
                 if after_epoch is not None:
                     record.update(after_epoch(epoch))
                 append_metrics(self.run_dir, record)
-                bar.set(**{k.split("/")[-1]: v for k, v in record.items() if k in self._shown})
+                bar.set(**{k.replace("/", "_"): v for k, v in record.items() if k in self._shown})
                 save_stage(self.folder, self.model, self.optimizer,
                            {"epoch": epoch + 1, "step": step, "done": epoch + 1 == self.epochs,
                             "metrics": record})

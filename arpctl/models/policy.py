@@ -190,7 +190,7 @@ class ARPPolicy(nn.Module):
         refine, head_logs = self.head.loss(cond.float(), base, residual)
         loss = ce + refine_weight * refine
         logs = {"prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
-                "refine_loss": float(refine), "base_l1": _masked_l1(base, actions, batch["action_is_pad"]).item(),
+                "refine_loss": float(refine.detach()), "base_l1": _masked_l1(base, actions, batch["action_is_pad"]).item(),
                 **{f"head_{k}": v for k, v in head_logs.items()}}
         return loss, logs
 

@@ -1,0 +1,52 @@
+"""The whole loop on a built-in Meta-World task, at a laptop budget.
+
+Collects scripted demos, runs a small `core` ablation (alignment x IRH, 2 seeds, 2 cells at a
+time) with Meta-World evaluations during training, prints the table, and draws the training
+curves and the t-SNE figure of visual embeddings against action latents. Rerunning reuses what
+is finished, so an interrupted demo continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "collect demos, run a small core ablation and print its table (the README's first command)"
+
+DEFAULT_TASK = "button-press-topdown-v3"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default=DEFAULT_TASK, help=f"Meta-World task [{DEFAULT_TASK}]")
+    p.add_argument("--out", default="demo-out", help="where data, runs, table and pictures go [demo-out]")
+    p.add_argument("--seeds", type=int, default=2, help="[2]")
+    p.add_argument("--jobs", type=int, default=2, help="cells trained at once [2]")
+    p.add_argument("--episodes", type=int, default=10, help="scripted demos [10]")
+    p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
+    p.add_argument("--tokenizer-epochs", type=int, default=10, help="[10]")
+    p.add_argument("--policy-epochs", type=int, default=20, help="[20]")
+    p.add_argument("--eval-every", type=int, default=5, help="policy epochs between evaluations [5]")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation [10]")
+    p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown")
+    p.add_argument("--force", action="store_true", help="start again from nothing")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+    from pathlib import Path
+
+    from arpctl.ablate_run import ablate_from_args
+
+    log = logging.getLogger("arpctl")
+    out = Path(args.out)
+    log.info("arpctl demo: %d demos of %s, a core ablation (%d seeds, %d+%d epochs) -> %s",
+             args.episodes, args.task, args.seeds, args.tokenizer_epochs, args.policy_epochs, out)
+    ablate_args = argparse.Namespace(
+        table="core", folder=None, dataset=None, task=[args.task], out=str(out), seeds=args.seeds,
+        budget="small", tokenizer_epochs=args.tokenizer_epochs, policy_epochs=args.policy_epochs,
+        eval_every=args.eval_every, eval_episodes=args.eval_episodes, set=[],
+        episodes=args.episodes, image_size=args.image_size, offline=False, jobs=args.jobs, plan=False,
+        format=args.format, plot=True, force=args.force, no_progress=args.no_progress)
+    code = ablate_from_args(ablate_args)
+    log.info("pictures: %s, %s; cells: %s", out / "curves.png", out / "tsne.png", out / "cells")
+    return code
