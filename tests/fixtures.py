@@ -1,0 +1,226 @@
+"""Fixture generators: LIBERO-layout HDF5 files (h5py) and multi-rate ROS 2 bags (rosbags writer).
+
+Values encode where they came from, so tests can check which message landed on which frame:
+- an action recorded at time t (seconds from the bag start) is [t, k] (k: its index);
+- joint jX has position X + t and velocity -X;
+- camera frame k is flat grey 20 + 6 * (k % 35) with a marker block in its top-left corner.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+START_NS = 1_700_000_000 * 1_000_000_000
+MARKER = (255, 0, 0)
+
+
+def at_ns(t: float) -> int:
+    """Log time of an event t seconds after the bag start."""
+    return START_NS + int(round(t * 1e9))
+
+
+def frame_grey(k: int) -> int:
+    return 20 + 6 * (k % 35)
+
+
+def marked_image(height: int, width: int, grey: int) -> np.ndarray:
+    """Upright RGB image: flat grey with a red block in the top-left quarter."""
+    image = np.full((height, width, 3), grey, np.uint8)
+    image[: height // 4, : width // 4] = MARKER
+    return image
+
+
+def grey_of(frames: np.ndarray) -> np.ndarray:
+    """Background grey of (T, h, w, 3) frames, read away from the marker."""
+    h, w = frames.shape[1:3]
+    return frames[:, h // 2:, w // 2:].reshape(len(frames), -1).mean(axis=1)
+
+
+def ordinal_of(grey: float) -> int:
+    return int(round((grey - 20) / 6))
+
+
+# -- LIBERO ----------------------------------------------------------------------------------------
+
+def write_libero(path: Path, instruction: str, *, demos: int = 2, steps: int = 6, size: int = 16,
+                 nan_at: tuple[int, int] | None = None, drop_obs: str | None = None,
+                 problem_info: bool = True) -> Path:
+    """A LIBERO-layout file; images stored upside down as LIBERO does (rotated 180 degrees)."""
+    import h5py
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_name"] = "Libero_Tabletop_Manipulation"
+        if problem_info:
+            data.attrs["problem_info"] = json.dumps({"language_instruction": instruction,
+                                                     "problem_name": "libero_tabletop_manipulation"})
+        data.attrs["env_args"] = json.dumps({"env_kwargs": {"control_freq": 20}})
+        data.attrs["num_demos"] = demos
+        data.attrs["total"] = demos * steps
+        for d in range(demos):
+            demo = data.create_group(f"demo_{d}")
+            t = np.arange(steps, dtype=np.float64)[:, None]
+            actions = d * 100 + t * 10 + np.arange(7)[None, :]
+            if nan_at is not None and nan_at[0] == d:
+                actions[nan_at[1], 2] = np.nan
+            demo.create_dataset("actions", data=actions)
+            obs = demo.create_group("obs")
+            upright = np.stack([marked_image(size, size, frame_grey(k)) for k in range(steps)])
+            stored = upright[:, ::-1, ::-1]
+            wrist = upright.copy()
+            wrist[:, -size // 4:, -size // 4:] = (0, 0, 255)  # wrist: blue block at bottom-right
+            obs_data = {
+                "agentview_rgb": stored,
+                "eye_in_hand_rgb": wrist[:, ::-1, ::-1],
+                "joint_states": d + t * 0.01 + np.arange(7)[None, :],
+                "gripper_states": np.hstack([t * 0.001, -t * 0.001]),
+                "ee_pos": np.zeros((steps, 3)),
+                "ee_ori": np.zeros((steps, 3)),
+                "ee_states": np.zeros((steps, 6)),
+            }
+            for key, value in obs_data.items():
+                if key != drop_obs:
+                    obs.create_dataset(key, data=value)
+            demo.create_dataset("rewards", data=np.zeros(steps))
+            demo.create_dataset("dones", data=np.eye(1, steps, steps - 1)[0])
+    return path
+
+
+# -- ROS 2 bags ------------------------------------------------------------------------------------
+
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = ("/cam/front",),
+              camera_hz: float = 30.0, camera_offset: float = 0.005, image: str = "jpeg",
+              size: tuple[int, int] = (48, 64), joints: tuple[str, ...] = ("j2", "j0", "j1"),
+              joint_hz: float = 200.0, action_hz: float = 200.0, action_type: str = "array",
+              camera_latency: float = 0.0, gaps: tuple[tuple[float, float], ...] = (),
+              camera_outage: tuple[float, float] | None = None, corrupt_frame: int | None = None,
+              extra_topic: bool = False) -> Path:
+    """A rosbag2 folder (metadata.yaml + .mcap) with cameras, /joint_states and /action.
+
+    image: "jpeg", "png", "rgb8", "bgr8" or "mono8". gaps: [a, b) seconds with no message at all;
+    camera_outage: [a, b) seconds with no camera frame. camera_latency: header stamps are that
+    much older than the log time. rosbags closes an MCAP chunk every ~1 MiB: raw frames of
+    120x160 give a bag of several chunks in a second or two.
+    """
+    import cv2
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    ts = _typestore()
+    T = ts.types
+    Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+    Compressed, Raw = T["sensor_msgs/msg/CompressedImage"], T["sensor_msgs/msg/Image"]
+    JointState = T["sensor_msgs/msg/JointState"]
+    Array, Layout = T["std_msgs/msg/Float64MultiArray"], T["std_msgs/msg/MultiArrayLayout"]
+
+    def header(t_ns: int):
+        return Header(stamp=Time(sec=t_ns // 10**9, nanosec=t_ns % 10**9), frame_id="")
+
+    def silent(t: float, spans) -> bool:
+        return any(a <= t < b for a, b in spans)
+
+    events: list[tuple[int, str, object]] = []
+    h, w = size
+    k = 0
+    for i in range(int(duration * camera_hz) + 1):
+        t = camera_offset + i / camera_hz
+        if t > duration or silent(t, gaps) or (camera_outage and silent(t, [camera_outage])):
+            continue
+        t_ns = at_ns(t)
+        rgb = marked_image(h, w, frame_grey(k))
+        stamp = header(t_ns - int(camera_latency * 1e9))
+        for topic in cameras:
+            if image in ("jpeg", "png"):
+                ok, buf = cv2.imencode(".jpg" if image == "jpeg" else ".png", rgb[:, :, ::-1],
+                                       [cv2.IMWRITE_JPEG_QUALITY, 95] if image == "jpeg" else [])
+                data = buf.ravel()
+                if corrupt_frame == k:
+                    data = np.frombuffer(b"this is not a jpeg at all", np.uint8)
+                msg = Compressed(header=stamp, format=image, data=data)
+            else:
+                pixels = {"rgb8": rgb, "bgr8": rgb[:, :, ::-1], "mono8": rgb[:, :, :1]}[image]
+                channels = pixels.shape[2]
+                msg = Raw(header=stamp, height=h, width=w, encoding=image, is_bigendian=0,
+                          step=w * channels, data=np.ascontiguousarray(pixels).ravel())
+            events.append((t_ns, topic, msg))
+        k += 1
+    for i in range(int(duration * joint_hz) + 1):
+        t = i / joint_hz
+        if silent(t, gaps):
+            continue
+        t_ns = at_ns(t)
+        index = np.array([int(j[1:]) for j in joints], dtype=np.float64)
+        events.append((t_ns, "/joint_states", JointState(
+            header=header(t_ns), name=list(joints), position=index + t, velocity=-index,
+            effort=np.zeros(0))))
+    for i in range(int(duration * action_hz) + 1):
+        t = i / action_hz
+        if silent(t, gaps):
+            continue
+        t_ns = at_ns(t) + 1_000  # 1 us after the joints: a distinct time
+        if action_type == "array":
+            msg = Array(layout=Layout(dim=[], data_offset=0), data=np.array([t, i], np.float64))
+        else:
+            msg = JointState(header=header(t_ns), name=["g1", "g0"], position=np.array([t, -t]),
+                             velocity=np.zeros(0), effort=np.zeros(0))
+        events.append((t_ns, "/action", msg))
+    if extra_topic:
+        events.append((START_NS, "/diagnostics", Array(layout=Layout(dim=[], data_offset=0),
+                                                      data=np.zeros(1))))
+    events.sort(key=lambda e: e[0])
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {}
+        for _, topic, msg in events:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msg.__msgtype__, typestore=ts)
+        for t_ns, topic, msg in events:
+            writer.write(conns[topic], t_ns, ts.serialize_cdr(msg, msg.__msgtype__))
+    return path
+
+
+def mcap_file(bag: Path) -> Path:
+    return next(bag.glob("*.mcap"))
+
+
+def truncate(path: Path, keep_fraction: float) -> int:
+    """Cut a file as a crash mid-recording would; returns the new size."""
+    size = int(path.stat().st_size * keep_fraction)
+    with open(path, "r+b") as f:
+        f.truncate(size)
+    return size
+
+
+RECIPE = """
+fps = {fps}
+task = "pick up the cube"
+time_base = "{time_base}"
+on_stale = "{on_stale}"
+{extra}
+
+[cameras.image]
+topic = "/cam/front"
+resize = [24, 32]
+
+[state]
+topic = "/joint_states"
+{state_extra}
+
+[action]
+topic = "/action"
+"""
+
+
+def write_recipe(path: Path, *, fps: float = 10, time_base: str = "log", on_stale: str = "drop",
+                 extra: str = "", state_extra: str = "", text: str | None = None) -> Path:
+    path.write_text(text if text is not None else RECIPE.format(
+        fps=fps, time_base=time_base, on_stale=on_stale, extra=extra, state_extra=state_extra))
+    return path
