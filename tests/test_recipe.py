@@ -75,6 +75,8 @@ def test_unknown_keys_are_rejected_naming_key_and_file(tmp_path, text, needle):
     (('topic = "/joints"', 'topic = "/joints"\nfields = ["torque"]'), "'torque' is not one of"),
     (('topic = "/joints"', 'topic = "/joints"\njoints = ["a", "a"]'), "state.joints: has duplicates"),
     (('[action]\ntopic = "/act"', ""), "action: missing"),
+    (("[state]", '[cameras.wrist]\ntopic = "/w"\nresize = [64, 64]\n[state]'),
+     "cameras.wrist.resize: [64, 64] differs from cameras.image's [128, 128]"),
     (('task = "stack"', ""), "task: missing"),
     (('[cameras.image]\ntopic = "/cam"', "cameras = {}"), "cameras: expected at least one"),
 ])

@@ -152,6 +152,11 @@ def parse_recipe(data: dict, source: str = "<recipe>", text: str = "") -> Recipe
     if not cameras_table.data:
         raise DataError(f"{source}: cameras: expected at least one [cameras.<name>] table")
     cameras = {name: _camera(name, cameras_table.table(name)) for name in cameras_table.data}
+    first = next(iter(cameras.values()))
+    for cam in cameras.values():
+        if cam.resize != first.resize:  # a dataset has one image shape (ChunkDataset.image_shape)
+            raise DataError(f"{source}: cameras.{cam.name}.resize: {list(cam.resize)} differs from "
+                            f"cameras.{first.name}'s {list(first.resize)}; all cameras need one size")
     return Recipe(
         fps=root.positive("fps"),
         task=root.get("task", str),

@@ -1,0 +1,102 @@
+"""Convert recordings into a LeRobotDataset v3.0 folder.
+
+  arpctl convert libero FILE.hdf5... --out D        LIBERO demos (one file per task, multi-task)
+  arpctl convert mcap BAG... --recipe R.toml --out D ROS 2 bags resampled to the recipe's fps
+
+A BAG is a rosbag2 folder, a bare .mcap file, or a folder of such bags (one episode each).
+The dataset appears at --out only once complete; an existing one is replaced only with --force.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Iterable, Iterator
+
+from arpctl import __version__
+
+HELP = "convert LIBERO HDF5 or ROS 2 bags (MCAP) into a LeRobot v3.0 dataset"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="source", metavar="SOURCE")
+    sub.required = True
+    libero = sub.add_parser("libero", help="LIBERO demonstrations (robomimic-layout HDF5)",
+                            description="One episode per demo; the task is the file's language "
+                                        "instruction; 20 fps; cameras image and wrist_image.")
+    libero.add_argument("files", nargs="+", type=Path, metavar="FILE.hdf5")
+    mcap = sub.add_parser("mcap", help="ROS 2 bags (rosbag2 folder or .mcap) with a TOML recipe",
+                          description="Topics are resampled to the recipe's fps: each frame takes the "
+                                      "latest message at or before its tick (see datasets/*.toml).")
+    mcap.add_argument("bags", nargs="+", type=Path, metavar="BAG")
+    mcap.add_argument("--recipe", type=Path, required=True, help="TOML recipe (see datasets/)")
+    mcap.add_argument("--salvage", action="store_true",
+                      help="convert what precedes the damage in a truncated bag")
+    for p in (libero, mcap):
+        p.add_argument("--out", type=Path, required=True, help="dataset folder to write")
+        p.add_argument("--force", action="store_true", help="replace an existing --out")
+        p.add_argument("--json", action="store_true", help="summary as JSON on stdout")
+
+
+def run(args: argparse.Namespace) -> int:
+    from arpctl.data.lerobot import write_dataset
+    from arpctl.fsutil import check_output_free
+    from arpctl.output import print_json
+
+    check_output_free(args.out, args.force)  # before minutes of reading, not after
+    if args.source == "libero":
+        summary = _libero(args, write_dataset)
+    else:
+        summary = _mcap(args, write_dataset)
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"wrote {summary['episodes']} episodes, {summary['frames']} frames "
+              f"({summary['fps']:g} fps) to {summary['out']}")
+    return 0
+
+
+def _with_progress(episodes: Iterable, total: int | None, unit: str) -> Iterator:
+    from arpctl.progress import Progress
+
+    with Progress(total, "convert", unit=unit) as bar:
+        for episode in episodes:
+            yield episode
+            bar.update(1, frames=episode.length)
+
+
+def _provenance(source: str, files: list[Path], **extra) -> dict:
+    return {"tool": "arpctl", "arpctl_version": __version__, "source": source,
+            "files": [str(f) for f in files], **extra}
+
+
+def _libero(args, write_dataset) -> dict:
+    from arpctl.sources import libero
+
+    total = libero.count_demos(args.files)
+    summary = write_dataset(_with_progress(libero.read_libero(args.files), total, "episode"),
+                            args.out, fps=libero.FPS, robot_type=libero.ROBOT_TYPE,
+                            provenance=_provenance("libero", args.files), force=args.force)
+    return {"source": "libero", **summary}
+
+
+def _print_salvage(report) -> None:
+    text = report.line() if report.damaged else f"{report.bag}: no damage found"
+    print(f"arpctl: salvage: {text}", file=sys.stderr)
+
+
+def _mcap(args, write_dataset) -> dict:
+    from arpctl.sources.mcap import McapSource, find_bags
+    from arpctl.sources.recipe import load_recipe
+
+    recipe = load_recipe(args.recipe)
+    bags = find_bags(args.bags)
+    source = McapSource(bags, recipe, salvage=args.salvage)
+    source.on_salvage = _print_salvage
+    provenance = _provenance("mcap", bags, recipe_file=str(args.recipe), recipe=recipe.text)
+    summary = write_dataset(_with_progress(source, None, "episode"), args.out, fps=recipe.fps,
+                            robot_type=recipe.robot_type, provenance=provenance, force=args.force)
+    return {"source": "mcap", **summary, "bags": source.stats,
+            "salvaged": [asdict(r) for r in source.salvage_reports]}
