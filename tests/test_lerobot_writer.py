@@ -148,3 +148,16 @@ def test_inconsistent_episodes_are_refused(tmp_path):
     with pytest.raises(DataError, match="no episodes"):
         write(tmp_path, [])
     assert not (tmp_path / "ds").exists()
+
+
+def test_write_video_pads_odd_sizes_and_is_atomic(tmp_path):
+    from arpctl.data.video import decode_video, write_video
+
+    frames = make_episode(5, size=16).images["corner2"][:, :15, :15]
+    path = write_video(tmp_path / "clip.mp4", frames, fps=30)
+    decoded = []
+    assert decode_video(path, 30, lambda t, rgb: decoded.append((t, rgb))) == 5
+    assert [round(t * 30) for t, _ in decoded] == [0, 1, 2, 3, 4]
+    assert decoded[0][1].shape == (16, 16, 3)
+    assert np.abs(decoded[2][1][:15, :15].astype(int) - frames[2]).mean() < 8
+    assert [p.name for p in tmp_path.iterdir()] == ["clip.mp4"]

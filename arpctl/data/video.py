@@ -73,6 +73,29 @@ class VideoWriter:
             pass
 
 
+def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
+    """One mp4 of `frames (T, h, w, 3) uint8` (e.g. a rollout), written to a temporary name first.
+
+    Odd sizes are padded by one edge pixel (4:2:0 video needs even sizes).
+    """
+    path = Path(path)
+    frames = np.asarray(frames, dtype=np.uint8)
+    h, w = frames.shape[1:3]
+    if h % 2 or w % 2:
+        frames = np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    writer = VideoWriter(tmp, fps, width=frames.shape[2], height=frames.shape[1])
+    try:
+        writer.write(frames)
+        writer.close()
+        os.replace(tmp, path)
+    except BaseException:
+        writer.abort()
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
 def decode_video(path: str | os.PathLike, fps: float,
                  place: Callable[[float, np.ndarray], None]) -> int:
     """Decode every frame of `path` in order, calling `place(timestamp_s, rgb (h, w, 3))`.

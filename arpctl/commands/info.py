@@ -1,0 +1,90 @@
+"""Describe a dataset (meta/info.json) or a run folder (config.json).
+
+  arpctl info data/mw-pick-place
+  arpctl info runs/arp --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HELP = "describe a dataset or a run folder"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("path", help="a dataset folder or a run folder")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def describe_dataset(root: Path) -> dict:
+    """Episodes, frames, fps, features with shapes, tasks, and a stats summary."""
+    import pyarrow.parquet as pq
+
+    from arpctl.data.reader import load_info
+    from arpctl.errors import DataError
+
+    info = load_info(root)
+    tasks_path = root / "meta" / "tasks.parquet"
+    if not tasks_path.is_file():
+        raise DataError(f"{tasks_path}: missing")
+    table = pq.read_table(tasks_path)
+    name = "task" if "task" in table.column_names else "__index_level_0__"
+    by_index = dict(zip(table.column("task_index").to_pylist(), table.column(name).to_pylist()))
+    stats_path = root / "meta" / "stats.json"
+    stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    summary = {
+        k: {s: stats[k][s] for s in ("mean", "std", "min", "max") if s in stats[k]}
+        for k, f in info["features"].items() if k in stats and f["dtype"] not in ("video", "image")
+        and k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")
+    }
+    provenance_path = root / "meta" / "arpctl_provenance.json"
+    return {
+        "dataset": str(root),
+        "codebase_version": info["codebase_version"],
+        "robot_type": info.get("robot_type"),
+        "episodes": info["total_episodes"],
+        "frames": info["total_frames"],
+        "fps": info["fps"],
+        "features": {k: {"dtype": f["dtype"], "shape": f["shape"]} for k, f in info["features"].items()},
+        "tasks": [by_index[i] for i in sorted(by_index)],
+        "stats": summary,
+        "provenance": json.loads(provenance_path.read_text()) if provenance_path.is_file() else None,
+    }
+
+
+def _fmt(values) -> str:
+    return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
+
+
+def run(args: argparse.Namespace) -> int:
+    from arpctl.errors import ArpctlError
+    from arpctl.output import format_table, print_json
+
+    path = Path(args.path)
+    if (path / "meta" / "info.json").is_file():
+        doc = describe_dataset(path)
+    elif (path / "config.json").is_file():
+        from arpctl.runs import describe_run
+
+        doc = describe_run(path)
+    else:
+        raise ArpctlError(f"{path}: neither a dataset (meta/info.json) nor a run folder (config.json)")
+    if args.json:
+        print_json(doc)
+        return 0
+    if "features" not in doc:  # a run folder: its description is nested; print it as JSON
+        print_json(doc)
+        return 0
+    print(f"{doc['dataset']}: LeRobotDataset {doc['codebase_version']}, robot {doc['robot_type']}")
+    print(f"{doc['episodes']} episodes, {doc['frames']} frames at {doc['fps']} fps, "
+          f"{len(doc['tasks'])} task(s): {', '.join(doc['tasks'])}\n")
+    rows = [(k, f["dtype"], "x".join(map(str, f["shape"]))) for k, f in doc["features"].items()]
+    print(format_table(["feature", "dtype", "shape"], rows))
+    if doc["stats"]:
+        print()
+        rows = [(k, _fmt(s["mean"]), _fmt(s["std"]), _fmt(s["min"]), _fmt(s["max"]))
+                for k, s in doc["stats"].items()]
+        print(format_table(["stats", "mean", "std", "min", "max"], rows))
+    return 0

@@ -1,0 +1,97 @@
+"""Scripted Meta-World demos -> dataset: the collector, the CLI, and reading it back."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from arpctl.cli import main
+from arpctl.data.reader import ChunkDataset
+from arpctl.envs.metaworld import MetaWorldEnv
+from arpctl.errors import ArpctlError, UsageError
+from arpctl.sources.metaworld import EXTRA_STEPS, collect_metaworld, expert_policy, record_demo
+
+
+def test_demo_stops_a_few_steps_after_success():
+    with MetaWorldEnv("reach-v3", image_size=16) as env:
+        episode, ok = record_demo(env, expert_policy("reach-v3"), 0, 0.0, np.random.default_rng(0))
+        assert ok and episode.success and episode.task == "reach-v3"
+        assert episode.images["corner2"].shape == (episode.length, 16, 16, 3)
+        assert np.abs(episode.actions).max() <= 1.0
+        # Replaying the recorded actions from the same seed reproduces the states and the success.
+        env.reset(seed=0)
+        successes = [env.step(a)[3]["success"] for a in episode.actions]
+        assert successes[-EXTRA_STEPS - 1] and not successes[-EXTRA_STEPS - 2]
+
+
+def test_failed_demos_are_dropped_and_counted(tmp_path):
+    # With 48 steps the reach expert makes it on seeds 0 and 2 but not on seed 1.
+    summary = collect_metaworld("reach-v3", 2, tmp_path / "ds", image_size=16, max_steps=48,
+                                progress=False)
+    assert summary["episodes"] == 2 and summary["failed"] == {"reach-v3": 1}
+    prov = json.loads((tmp_path / "ds/meta/arpctl_provenance.json").read_text())
+    assert prov["seeds"] == {"reach-v3": [0, 2]} and prov["failed_seeds"] == {"reach-v3": [1]}
+    assert prov["experts"] == {"reach-v3": "SawyerReachV3Policy"}
+
+
+def test_expert_that_never_succeeds_writes_nothing(tmp_path):
+    with pytest.raises(ArpctlError, match=r"reach-v3: the scripted expert succeeded on only 0 of 12"):
+        collect_metaworld("reach-v3", 1, tmp_path / "ds", image_size=16, max_steps=5, progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_multi_task_dataset(tmp_path):
+    summary = collect_metaworld(["reach-v3", "button-press-topdown-v3"], 1, tmp_path / "ds",
+                                seed=4, image_size=32, progress=False)
+    assert summary["tasks"] == ["reach-v3", "button-press-topdown-v3"]
+    ds = ChunkDataset(tmp_path / "ds", horizon=8)
+    assert ds.tasks == ["reach-v3", "button-press-topdown-v3"] and ds.num_episodes == 2
+    assert ds.fps == 80.0 and ds.action_dim == 4 and ds.state_dim == 8
+    b = ds.batch(ds.sample_ids([1])[:1])
+    assert b["task_index"].tolist() == [1]
+
+
+def test_cli_collect_and_read_back(tmp_path, capsys):
+    out = tmp_path / "mw"
+    args = ["collect", "metaworld", "--task", "button-press-topdown-v3", "--episodes", "2",
+            "--out", str(out), "--image-size", "64", "--seed", "3", "--json", "--no-progress"]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 2 and summary["cameras"] == ["corner2"]
+    assert main(args) == 1  # exists, no --force
+    assert "already exists" in capsys.readouterr().err
+
+    # The decoded video frames are the rendered frames, within codec error.
+    with MetaWorldEnv("button-press-topdown-v3", image_size=64) as env:
+        original, _ = record_demo(env, expert_policy("button-press-topdown-v3"), 3, 0.0,
+                                  np.random.default_rng(0))
+    ds = ChunkDataset(out, horizon=16)
+    ids = ds.sample_ids([0])
+    assert len(ids) == original.length
+    b = ds.batch(ids)
+    np.testing.assert_allclose(b["states"][:, 0], original.states, atol=1e-6)
+    np.testing.assert_allclose(b["actions"][:, 0], original.actions, atol=1e-6)
+    decoded = b["images"]["corner2"][:, 0].astype(np.int16)
+    frames = original.images["corner2"].astype(np.int16)
+    # 4:2:0 chroma on unantialiased 64 px renders costs ~6 grey levels on average (crf 20).
+    assert np.abs(decoded - frames).mean() < 8.0
+    step = np.abs(frames[1:] - frames[:-1]).mean(axis=(1, 2, 3))
+    err = np.abs(decoded[1:] - frames[1:]).mean(axis=(1, 2, 3))
+    err_shifted = np.abs(decoded[1:] - frames[:-1]).mean(axis=(1, 2, 3))
+    # Frames are where they belong: each is nearer its own original than the previous one
+    # wherever the scene visibly moved.
+    moving = step > 2.0
+    assert moving.sum() > 10 and (err[moving] < err_shifted[moving]).all()
+    episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert episodes[1]["dataset_from_index"] == original.length
+
+
+def test_cli_usage_errors(tmp_path, capsys):
+    base = ["collect", "metaworld", "--episodes", "1", "--out", str(tmp_path / "x"), "--no-progress"]
+    assert main(base + ["--task", "pick-place-v9"]) == 2
+    assert "pick-place-v3" in capsys.readouterr().err
+    assert main(base + ["--task", "reach-v3", "--image-size", "63"]) == 2
+    with pytest.raises(UsageError):
+        collect_metaworld([], 1, tmp_path / "y")
+    assert not (tmp_path / "x").exists()
