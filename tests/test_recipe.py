@@ -72,6 +72,7 @@ def test_unknown_keys_are_rejected_naming_key_and_file(tmp_path, text, needle):
     (("fps = 20", 'fps = 20\ntime_base = "gps"'), "time_base: expected one of 'log', 'header'"),
     (("fps = 20", 'fps = 20\non_stale = "ignore"'), "on_stale: expected one of"),
     (('topic = "/cam"', 'topic = "/cam"\nresize = [64]'), "cameras.image.resize: expected [height, width]"),
+    (('topic = "/cam"', 'topic = "/cam"\nresize = [63, 64]'), "cameras.image.resize: expected even numbers"),
     (('topic = "/joints"', 'topic = "/joints"\nfields = ["torque"]'), "'torque' is not one of"),
     (('topic = "/joints"', 'topic = "/joints"\njoints = ["a", "a"]'), "state.joints: has duplicates"),
     (('[action]\ntopic = "/act"', ""), "action: missing"),

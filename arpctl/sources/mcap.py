@@ -7,6 +7,9 @@ straight into the episode's arrays, and yields each episode as soon as its frame
 
 from __future__ import annotations
 
+import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -24,6 +27,8 @@ ARRAYS = ("std_msgs/msg/Float64MultiArray", "std_msgs/msg/Float32MultiArray")
 CAMERA_TYPES = (IMAGE, COMPRESSED_IMAGE)
 ACTION_TYPES = (*ARRAYS, JOINT_STATE)
 RAW_ENCODINGS = ("rgb8", "bgr8", "mono8")
+DECODE_THREADS = min(4, os.cpu_count() or 1)
+IN_FLIGHT = 64  # frames decoding at once: bounds the memory of messages held for the threads
 
 
 def find_bags(paths: Iterable[str | Path]) -> list[Path]:
@@ -116,13 +121,14 @@ class _SalvageStream:
         self.topics: dict[str, str] = {}
         self.counts: dict[str, int] = {}
         self.report = SalvageReport(bag=str(bag))
+        from mcap_ros2.decoder import DecoderFactory
+
+        self._factory = DecoderFactory()
+        self._decoders: dict[int, Callable[[bytes], Any]] = {}
 
     def scan(self, topics: set[str]) -> Iterator[tuple[str, int, Any]]:
         from mcap.reader import NonSeekingReader
-        from mcap_ros2.decoder import DecoderFactory
 
-        factory = DecoderFactory()
-        decoders: dict[int, Callable[[bytes], Any]] = {}
         report = SalvageReport(bag=str(self.bag))
         last_ns = None
         for path in self.files:
@@ -130,7 +136,7 @@ class _SalvageStream:
             with open(path, "rb") as f:
                 good = 0
                 try:
-                    reader = NonSeekingReader(f, decoder_factories=[factory])
+                    reader = NonSeekingReader(f)
                     for schema, channel, message in reader.iter_messages(log_time_order=False):
                         # Chunks are read whole before their messages come out: this is a chunk end.
                         good = f.tell()
@@ -141,9 +147,7 @@ class _SalvageStream:
                             self.counts[channel.topic] = 0
                         self.counts[channel.topic] += 1
                         if channel.topic in topics:
-                            if channel.id not in decoders:
-                                decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
-                            yield channel.topic, message.log_time, (decoders[channel.id], message.data)
+                            yield channel.topic, message.log_time, (channel, schema, message.data)
                     good = size
                 except Exception as err:  # noqa: BLE001 - salvage means: keep what came before any failure
                     report.damaged = True
@@ -163,9 +167,18 @@ class _SalvageStream:
         self.report = report
 
     def decode(self, payload: Any) -> Any:
-        decoder, data = payload
+        channel, schema, data = payload
+        decoder = self._decoders.get(channel.id)
         if decoder is None:
-            raise DataError(f"{self.bag}: a message has no ROS 2 (cdr + ros2msg) schema to decode it")
+            from mcap.exceptions import McapError
+
+            try:
+                decoder = self._factory.decoder_for(channel.message_encoding, schema)
+            except McapError as err:
+                raise DataError(f"{self.bag}: {channel.topic}: cannot parse its schema ({err})") from None
+            if decoder is None:
+                raise DataError(f"{self.bag}: {channel.topic}: not a ROS 2 topic (cdr + ros2msg schema)")
+            self._decoders[channel.id] = decoder
         return decoder(data)
 
     def close(self) -> None:
@@ -535,31 +548,50 @@ class McapSource:
         states = np.stack(index["state"].values).astype(np.float32)
         actions = np.stack(index["action"].values).astype(np.float32)
         images: dict[int, dict[str, np.ndarray]] = {}
+
+        def array(ep: int, name: str) -> np.ndarray:
+            arrays = images.setdefault(ep, {})
+            if name not in arrays:
+                h, w = recipe.cameras[name].resize
+                arrays[name] = np.empty((plans[ep][0].ticks.size, h, w, 3), np.uint8)
+            return arrays[name]
+
+        # JPEG decoding and resizing release the GIL: a few threads overlap them with reading.
+        pending: deque = deque()  # (future image, [(array, rows)])
+
+        def settle(limit: int) -> None:
+            while len(pending) > limit:
+                future, targets = pending.popleft()
+                image = future.result()
+                for target, rows in targets:
+                    target[rows] = image
+
         cams_of: dict[str, list[str]] = {}
         for name, cam in recipe.cameras.items():
             cams_of.setdefault(cam.topic, []).append(name)
         seen = {topic: 0 for topic in cams_of}
         next_ep = 0
-        for topic, log_ns, payload in stream.scan(set(cams_of)):
-            ordinal = seen[topic]
-            seen[topic] += 1
-            msg = None
-            for name in cams_of[topic]:
-                for ep, rows in wanted[name].get(ordinal, ()):
-                    msg = stream.decode(payload) if msg is None else msg
-                    arrays = images.setdefault(ep, {})
-                    if name not in arrays:
-                        h, w = recipe.cameras[name].resize
-                        arrays[name] = np.empty((plans[ep][0].ticks.size, h, w, 3), np.uint8)
-                    arrays[name][rows] = frames[name](msg, _stamp_ns(msg) or log_ns)
-            while next_ep < len(plans) and all(
-                    seen[recipe.cameras[n].topic] > last_needed[next_ep][n] for n in recipe.cameras):
-                _, ordinals = plans[next_ep]
-                yield Episode(
-                    actions=actions[ordinals["action"]], states=states[ordinals["state"]],
-                    images=images.pop(next_ep), task=recipe.task,
-                    action_names=action_vec.names, state_names=state_vec.names,
-                    source=str(bag) if len(plans) == 1 else f"{bag}#{next_ep}")
-                next_ep += 1
+        with ThreadPoolExecutor(DECODE_THREADS) as pool:
+            for topic, log_ns, payload in stream.scan(set(cams_of)):
+                ordinal = seen[topic]
+                seen[topic] += 1
+                msg = None
+                for name in cams_of[topic]:
+                    uses = wanted[name].get(ordinal)
+                    if uses:
+                        msg = stream.decode(payload) if msg is None else msg
+                        future = pool.submit(frames[name], msg, _stamp_ns(msg) or log_ns)
+                        pending.append((future, [(array(ep, name), rows) for ep, rows in uses]))
+                        settle(IN_FLIGHT)
+                while next_ep < len(plans) and all(
+                        seen[recipe.cameras[n].topic] > last_needed[next_ep][n] for n in recipe.cameras):
+                    settle(0)
+                    _, ordinals = plans[next_ep]
+                    yield Episode(
+                        actions=actions[ordinals["action"]], states=states[ordinals["state"]],
+                        images=images.pop(next_ep), task=recipe.task,
+                        action_names=action_vec.names, state_names=state_vec.names,
+                        source=str(bag) if len(plans) == 1 else f"{bag}#{next_ep}")
+                    next_ep += 1
         if next_ep < len(plans):
             raise DataError(f"{bag}: the bag ended before all picked camera frames were read again")

@@ -180,6 +180,8 @@ def _camera(name: str, t: _Table) -> CameraSpec:
                                    for v in resize):
         raise DataError(f"{t._where('resize')}: expected [height, width] as two positive integers, "
                         f"got {resize!r}")
+    if resize[0] % 2 or resize[1] % 2:  # fail now, not after reading the bags: yuv420p video
+        raise DataError(f"{t._where('resize')}: expected even numbers (the video is yuv420p), got {resize!r}")
     return CameraSpec(name=name, topic=t.get("topic", str), resize=(resize[0], resize[1]),
                       max_age=t.positive("max_age", None))
 
