@@ -3,8 +3,8 @@
 Writes a synthetic teleop bag with the rosbags writer (two 480x640 JPEG cameras at 30 Hz, joint
 states and actions at 200 Hz; 60 s, or 10 s with --quick) into a temporary folder, then times
 (a) the floor: reading, deserializing and cv2.imdecode of every frame at full size, and
-(b) the full `arpctl convert mcap` to a 30 fps, 128x128 LeRobot dataset (video encoding included).
-The goal is (b) within 2x (a).
+(b) the full `arpctl convert mcap` to a 30 fps, 128x128 LeRobot dataset (video encoding included),
+and, for the breakdown, the MCAP source alone (no writing). The goal is (b) within 2x (a).
 
   python benchmarks/convert.py [--quick] [--out FILE.json]
 """
@@ -122,6 +122,19 @@ def floor(path: Path) -> dict:
     return {"seconds": total, "read_deserialize_s": total + read_s, "frames": frames, "messages": messages}
 
 
+def source_only(path: Path) -> float:
+    """The MCAP source alone (read, resample, decode the picked frames), without writing."""
+    import tomllib
+
+    from arpctl.sources.mcap import McapSource, find_bags
+    from arpctl.sources.recipe import parse_recipe
+
+    t0 = time.perf_counter()
+    for _ in McapSource(find_bags([path]), parse_recipe(tomllib.loads(RECIPE))):
+        pass
+    return time.perf_counter() - t0
+
+
 def convert(path: Path, work: Path) -> dict:
     from arpctl.cli import main
 
@@ -153,6 +166,7 @@ def main() -> None:
         bag_bytes = sum(p.stat().st_size for p in bag.iterdir())
         floor_result = floor(bag)
         convert_result = convert(bag, work)
+        convert_result["source_only_s"] = source_only(bag)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     report = {
