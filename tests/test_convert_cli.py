@@ -124,3 +124,11 @@ def test_usage_errors_exit_2(tmp_path):
     with pytest.raises(SystemExit) as err:
         main(["convert", "mcap", str(tmp_path), "--out", str(tmp_path / "o")])  # no --recipe
     assert err.value.code == 2
+
+
+def test_human_summary_mentions_left_out_ticks(tmp_path, capsys):
+    bag = write_bag(tmp_path / "bag", camera_outage=(0.4, 0.75))
+    recipe = write_recipe(tmp_path / "r.toml", extra="max_age = 0.15")
+    assert main(["convert", "mcap", str(bag), "--recipe", str(recipe), "--out", str(tmp_path / "ds"), "-v"]) == 0
+    out = capsys.readouterr().out
+    assert "wrote 1 episodes, 8 frames (10 fps)" in out and "2 ticks had no fresh message" in out

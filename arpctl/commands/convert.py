@@ -26,11 +26,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     libero = sub.add_parser("libero", help="LIBERO demonstrations (robomimic-layout HDF5)",
                             description="One episode per demo; the task is the file's language "
                                         "instruction; 20 fps; cameras image and wrist_image.")
-    libero.add_argument("files", nargs="+", type=Path, metavar="FILE.hdf5")
+    libero.add_argument("files", nargs="+", type=Path, metavar="FILE.hdf5",
+                        help="LIBERO files (<SCENE>_<instruction>_demo.hdf5)")
     mcap = sub.add_parser("mcap", help="ROS 2 bags (rosbag2 folder or .mcap) with a TOML recipe",
                           description="Topics are resampled to the recipe's fps: each frame takes the "
                                       "latest message at or before its tick (see datasets/*.toml).")
-    mcap.add_argument("bags", nargs="+", type=Path, metavar="BAG")
+    mcap.add_argument("bags", nargs="+", type=Path, metavar="BAG",
+                      help="rosbag2 folder, .mcap file, or a folder of them")
     mcap.add_argument("--recipe", type=Path, required=True, help="TOML recipe (see datasets/)")
     mcap.add_argument("--salvage", action="store_true",
                       help="convert what precedes the damage in a truncated bag")
@@ -38,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--out", type=Path, required=True, help="dataset folder to write")
         p.add_argument("--force", action="store_true", help="replace an existing --out")
         p.add_argument("--json", action="store_true", help="summary as JSON on stdout")
+        p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                       help="debug logs and full tracebacks")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,6 +59,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {summary['episodes']} episodes, {summary['frames']} frames "
               f"({summary['fps']:g} fps) to {summary['out']}")
+        stale = sum(b["stale_ticks_dropped"] + b["ticks_discarded"] for b in summary.get("bags", []))
+        if stale:
+            print(f"{stale} ticks had no fresh message on some topic and were left out (see --json)")
     return 0
 
 
