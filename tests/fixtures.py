@@ -220,7 +220,7 @@ topic = "/action"
 
 
 def write_recipe(path: Path, *, fps: float = 10, time_base: str = "log", on_stale: str = "drop",
-                 extra: str = "", state_extra: str = "", text: str | None = None) -> Path:
-    path.write_text(text if text is not None else RECIPE.format(
-        fps=fps, time_base=time_base, on_stale=on_stale, extra=extra, state_extra=state_extra))
+                 extra: str = "", state_extra: str = "") -> Path:
+    path.write_text(RECIPE.format(fps=fps, time_base=time_base, on_stale=on_stale, extra=extra,
+                                  state_extra=state_extra))
     return path

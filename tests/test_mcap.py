@@ -84,6 +84,13 @@ def test_joints_sorted_by_name_or_recipe_order(tmp_path):
     np.testing.assert_allclose(ep.states[:, 2] - ep.states[:, 3], 1, atol=1e-6)
 
 
+def test_empty_joint_field_is_an_error(tmp_path):
+    bag = write_bag(tmp_path / "bag")   # effort is recorded empty, as many drivers do
+    recipe = write_recipe(tmp_path / "r.toml", state_extra='fields = ["position", "effort"]')
+    with pytest.raises(DataError, match=r"/joint_states at t=.*: effort has 0 values for 3 joints"):
+        convert(bag, recipe)
+
+
 def test_missing_joint_is_named(tmp_path):
     bag = write_bag(tmp_path / "bag")
     recipe = write_recipe(tmp_path / "r.toml", state_extra='joints = ["j0", "elbow"]')

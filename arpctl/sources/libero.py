@@ -58,9 +58,10 @@ def read_libero(paths: Iterable[str | Path]) -> Iterator[Episode]:
             task = _task(path, f)
             for demo in demos:
                 try:
-                    yield _episode(path, f, demo, task)
+                    episode = _episode(path, f, demo, task)
                 except OSError as err:  # a truncated file fails when a missing block is read
                     raise DataError(f"{path}: data/{demo}: unreadable ({err})") from None
+                yield episode
 
 
 def _open(path: Path, h5py) -> Any:

@@ -18,7 +18,7 @@ import numpy as np
 
 from arpctl.data.episode import Episode
 from arpctl.errors import DataError
-from arpctl.sources.recipe import ActionSpec, CameraSpec, Recipe, StateSpec
+from arpctl.sources.recipe import ActionSpec, CameraSpec, Recipe
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
