@@ -161,3 +161,36 @@ def test_write_video_pads_odd_sizes_and_is_atomic(tmp_path):
     assert decoded[0][1].shape == (16, 16, 3)
     assert np.abs(decoded[2][1][:15, :15].astype(int) - frames[2]).mean() < 8
     assert [p.name for p in tmp_path.iterdir()] == ["clip.mp4"]
+
+
+def test_episodes_are_streamed_not_kept(tmp_path):
+    import gc
+    import weakref
+
+    refs = []
+
+    def episodes():
+        for i in range(4):
+            if i >= 2:
+                gc.collect()
+                assert refs[i - 2]() is None, f"episode {i - 2}'s frames are still held"
+            episode = make_episode(6, seed=i, size=16)
+            refs.append(weakref.ref(episode.images["corner2"]))
+            yield episode
+            del episode
+
+    assert write(tmp_path, episodes())["episodes"] == 4
+
+
+def test_no_cameras_and_no_state(tmp_path):
+    from arpctl.data.reader import ChunkDataset
+
+    ep = Episode(actions=np.ones((5, 3)), states=np.zeros((5, 0)), images={}, task="t")
+    summary = write(tmp_path, [ep])
+    assert summary["cameras"] == []
+    info = json.loads((tmp_path / "ds/meta/info.json").read_text())
+    assert info["video_path"] is None and info["features"]["observation.state"]["shape"] == [0]
+    ds = ChunkDataset(tmp_path / "ds", horizon=2)
+    b = ds.batch(np.array([4]))
+    assert b["states"].shape == (1, 1, 0) and b["images"] == {} and ds.cameras == []
+    np.testing.assert_array_equal(b["action_is_pad"], [[False, True]])

@@ -196,7 +196,9 @@ class _Writer:
         data = {k: np.concatenate(v) for k, v in self.columns.items()}
         arrays = {}
         for key, values in data.items():
-            if values.ndim == 2:
+            if values.ndim == 2 and values.shape[1] == 0:  # e.g. a recording with no proprioception
+                arrays[key] = pa.array([[]] * len(values), type=pa.list_(pa.float32()))
+            elif values.ndim == 2:
                 flat = pa.array(values.astype(np.float32).reshape(-1))
                 arrays[key] = pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
             else:
