@@ -88,6 +88,7 @@ class ChunkDataset:
         self.video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
         self.cameras = [k[len(IMAGE_PREFIX):] if k.startswith(IMAGE_PREFIX) else k
                         for k in self.video_keys]
+        # (h, w) of the first camera; each camera's frames keep their own size
         self.image_shape = (tuple(features[self.video_keys[0]]["shape"][:2])
                             if self.video_keys else (0, 0))
 
@@ -96,7 +97,8 @@ class ChunkDataset:
         self.tasks = self._load_tasks()
         stats_path = self.root / "meta" / "stats.json"
         self.stats = from_json(json.loads(stats_path.read_text())) if stats_path.is_file() else {}
-        self._images = {camera: self._video_cache(key, camera, cache_dir)
+        cache = self._cache_folder(cache_dir) if self.video_keys else None
+        self._images = {camera: self._video_cache(key, cache / f"{camera}.u8")
                         for key, camera in zip(self.video_keys, self.cameras)}
 
     # -- loading -------------------------------------------------------------------------------
@@ -184,12 +186,10 @@ class ChunkDataset:
                 return folder
         raise DataError(f"{candidates[-1]}: cannot create a video cache folder there")
 
-    def _video_cache(self, key: str, camera: str, cache_dir) -> np.ndarray:
-        h, w = self.image_shape
-        shape = (len(self.actions), h, w, 3)
-        if not hasattr(self, "_cache"):
-            self._cache = self._cache_folder(cache_dir)
-        path = self._cache / f"{camera}.u8"
+    def _video_cache(self, key: str, path: Path) -> np.ndarray:
+        """The camera's frames as a read-only (frames, h, w, 3) memmap, decoding on first use."""
+        h, w = self.info["features"][key]["shape"][:2]
+        shape = (len(self.actions), int(h), int(w), 3)
         if path.is_file() and path.stat().st_size == int(np.prod(shape)):
             return np.memmap(path, dtype=np.uint8, mode="r", shape=shape)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -133,7 +133,6 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
     Returns the writer's summary plus failed (per task), seconds and demos_per_s.
     """
     from arpctl.data.lerobot import write_dataset
-    from arpctl.envs.metaworld import check_task
     from arpctl.fsutil import check_output_free
     from arpctl.progress import Progress
 
@@ -141,7 +140,7 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
     if not tasks:
         raise UsageError("no Meta-World task given")
     for task in tasks:
-        expert_policy(check_task(task))
+        expert_policy(task)  # a bad name fails here, before anything is written
     if episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {episodes}")
     check_output_free(Path(out), force)
