@@ -92,6 +92,8 @@ def test_cli_usage_errors(tmp_path, capsys):
     assert main(base + ["--task", "pick-place-v9"]) == 2
     assert "pick-place-v3" in capsys.readouterr().err
     assert main(base + ["--task", "reach-v3", "--image-size", "63"]) == 2
+    assert main(base + ["--task", "reach-v3,push-v9"]) == 2
+    assert "push-v9" in capsys.readouterr().err
     with pytest.raises(UsageError):
         collect_metaworld([], 1, tmp_path / "y")
     assert not (tmp_path / "x").exists()
