@@ -107,3 +107,12 @@ def test_step_without_render():
         obs, _, _, _ = env.step(np.array([0.0, 0.0, 1.0, 0.0]), render=False)
         assert obs["images"] == {} and obs["state"][2] > first["state"][2]
         assert not_blank(env.render()["corner2"])
+
+
+def test_black_frames_are_an_error(monkeypatch):
+    from arpctl.errors import ArpctlError
+
+    with MetaWorldEnv("reach-v3", seed=0, image_size=16) as env:
+        monkeypatch.setattr(env._renderer, "render", lambda data, camera: np.zeros((16, 16, 3), np.uint8))
+        with pytest.raises(ArpctlError, match="all-black frame"):
+            env.reset()

@@ -18,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from arpctl.errors import UsageError  # noqa: E402
+from arpctl.errors import ArpctlError, UsageError  # noqa: E402
 
 # PyOpenGL logs "No OpenGL_accelerate module loaded" at INFO, which the CLI would show.
 logging.getLogger("OpenGL").setLevel(logging.WARNING)
@@ -173,7 +173,13 @@ class MetaWorldEnv:
             self._seeded = True
         raw, _ = self._env.reset()
         self._steps = 0
-        return self._obs(raw)
+        obs = self._obs(raw)
+        for camera, image in obs["images"].items():
+            # A scene always has lit pixels: all-black means a broken GL context, not a dark room.
+            if not image.any():
+                raise ArpctlError(f"{self.task}: camera {camera} rendered an all-black frame "
+                                  f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')}); the GL context is broken")
+        return obs
 
     def step(self, action, render: bool = True) -> tuple[dict, float, bool, dict]:
         """`render=False` skips the (dominant) rendering cost: obs["images"] is then {}."""
