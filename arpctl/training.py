@@ -60,7 +60,7 @@ def append_metrics(run_dir: Path, record: dict) -> None:
 
 
 def truncate_metrics(run_dir: Path, stage: str, from_epoch: int) -> None:
-    """On resume, drop the records of epochs that will be trained again (and of later stages)."""
+    """On resume from `from_epoch` finished epochs, drop the records of epochs trained again (and later stages)."""
     path = run_dir / METRICS
     if not path.exists():
         return
@@ -72,7 +72,7 @@ def truncate_metrics(run_dir: Path, stage: str, from_epoch: int) -> None:
         except json.JSONDecodeError:
             continue
         rec_stage = rec.get("stage", "")
-        if order.get(rec_stage, 0) < order[stage] or (rec_stage == stage and rec.get("epoch", 0) < from_epoch):
+        if order.get(rec_stage, 0) < order[stage] or (rec_stage == stage and rec.get("epoch", 0) <= from_epoch):
             keep.append(line)
     atomic_write_bytes(path, ("\n".join(keep) + "\n" if keep else "").encode())
 

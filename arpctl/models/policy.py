@@ -97,7 +97,7 @@ class SkillModel(nn.Module):
         out = self.tokenizer(actions, obs_emb=visual if self.obs_cond else None)
         recon = _masked_l1(out.recon.float(), actions, batch["action_is_pad"])
         loss = recon + out.quant.aux_loss
-        logs = {"recon_l1": recon.item(), "quant_aux": float(out.quant.aux_loss),
+        logs = {"recon_l1": recon.item(), "quant_aux": float(out.quant.aux_loss.detach()),
                 **{f"quant_{k}": v for k, v in out.quant.logs.items()}}
         if self.alignment is not None:
             align, align_logs = self.alignment(out.latent, visual)

@@ -1,0 +1,164 @@
+"""`arpctl train` end to end on real scripted Meta-World demos, with tiny networks."""
+
+import json
+
+import numpy as np
+import pytest
+from safetensors.torch import load_file
+
+from arpctl.cli import main
+from arpctl.data.episode import Episode
+from arpctl.data.lerobot import write_dataset
+from mw_fixtures import TINY, collect_demos
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return collect_demos(tmp_path_factory.mktemp("train"))
+
+
+def train(dataset, out, *extra) -> int:
+    return main(["train", str(dataset), "--out", str(out), *TINY, *extra])
+
+
+def metrics(run, stage):
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [m for m in lines if m["stage"] == stage]
+
+
+def weights(path):
+    return load_file(str(path / "model.safetensors"))
+
+
+def assert_same_weights(a, b):
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for key in wa:
+        assert np.array_equal(wa[key].numpy(), wb[key].numpy()), key
+
+
+def test_tokenizer_learns_and_alignment_retrieves(demos, tmp_path):
+    run = tmp_path / "run"
+    assert train(demos, run, "--stage", "tokenizer", "--tokenizer-epochs", "12", "--steps-per-epoch", "8",
+                 "--lr", "3e-3") == 0
+    history = metrics(run, "tokenizer")
+    last = history[-1]
+    # reconstruction on the held-out episode is far better than predicting the mean action
+    assert last["val/recon_l1"] < 0.5 * last["val/mean_action_l1"]
+    assert last["val/recon_l1"] < history[0]["val/recon_l1"]
+    # in-batch retrieval (action latent -> its image) beats chance (1 / batch of 16) clearly
+    assert np.mean([m["train/retrieval_top1"] for m in history[-3:]]) > 2 / 16
+    assert (run / "tokenizer" / "state.json").is_file() and not (run / "policy").exists()
+
+
+@pytest.mark.parametrize("quantizer", ["fsq", "vq", "lfq"])
+@pytest.mark.parametrize("decoder", ["state-independent", "obs-cond"])
+@pytest.mark.parametrize("align", ["0", "1"])
+def test_every_stage_one_variant_trains(demos, tmp_path, quantizer, decoder, align):
+    run = tmp_path / "run"
+    assert train(demos, run, "--stage", "tokenizer", "--tokenizer-epochs", "2", "--steps-per-epoch", "2",
+                 "--quantizer", quantizer, "--decoder", decoder, "--align-weight", align, "--json") == 0
+    last = metrics(run, "tokenizer")[-1]
+    assert np.isfinite(last["train/loss"]) and 0 < last["val/quant_usage"] <= 1
+    assert ("train/retrieval_top1" in last) == (align == "1")
+
+
+def test_same_seed_same_weights_and_resume_is_exact(demos, tmp_path, monkeypatch):
+    opts = ["--tokenizer-epochs", "2", "--policy-epochs", "3", "--steps-per-epoch", "3"]
+    assert train(demos, tmp_path / "a", *opts) == 0
+    assert train(demos, tmp_path / "b", *opts) == 0
+    for stage in ("tokenizer", "policy"):
+        assert_same_weights(tmp_path / "a" / stage, tmp_path / "b" / stage)
+
+    # interrupt a third run in the middle of its second policy epoch, then resume it
+    import arpctl.training as training
+
+    real, calls = training.to_tensors, {"n": 0}
+
+    def interrupt_after_some_batches(batch):
+        calls["n"] += 1
+        if calls["n"] == 2 * 3 + 2 + 3 + 2:  # tokenizer (2 x 3 steps + 2 val batches) + 1 policy epoch + 2
+            raise KeyboardInterrupt
+        return real(batch)
+
+    monkeypatch.setattr(training, "to_tensors", interrupt_after_some_batches)
+    assert train(demos, tmp_path / "c", *opts) == 130
+    state = json.loads((tmp_path / "c" / "policy" / "state.json").read_text())
+    assert state["epoch"] == 1 and not state["done"]
+    monkeypatch.setattr(training, "to_tensors", real)
+    assert train(demos, tmp_path / "c", *opts, "--resume") == 0
+    for stage in ("tokenizer", "policy"):
+        assert_same_weights(tmp_path / "a" / stage, tmp_path / "c" / stage)
+    assert [m["epoch"] for m in metrics(tmp_path / "c", "policy")] == [1, 2, 3]
+
+
+@pytest.fixture(scope="module")
+def tokenizer_run(demos, tmp_path_factory):
+    run = tmp_path_factory.mktemp("tok") / "tok"
+    assert train(demos, run, "--stage", "tokenizer", "--tokenizer-epochs", "2", "--steps-per-epoch", "3") == 0
+    return run
+
+
+@pytest.mark.parametrize("head", ["none", "mlp", "irh", "ddpm", "flow"])
+def test_every_head_trains_on_a_shared_tokenizer(demos, tokenizer_run, tmp_path, head, capsys):
+    run = tmp_path / head
+    assert train(demos, run, "--stage", "policy", "--tokenizer-from", str(tokenizer_run), "--head", head,
+                 "--tokenizer-epochs", "2", "--steps-per-epoch", "3", "--policy-epochs", "2",
+                 "--lambda-t0", "0") == 0
+    assert_same_weights(tokenizer_run / "tokenizer", run / "tokenizer")
+    last = metrics(run, "policy")[-1]
+    assert np.isfinite(last["train/prior_ce"]) and 0 <= last["val/token_acc"] <= 1
+    capsys.readouterr()
+    assert main(["eval", str(run), "--dataset", str(demos)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["samples"] > 0 and np.isfinite(report["refined_l1"])
+    if head == "none":
+        assert report["refined_l1"] == pytest.approx(report["base_l1"])
+
+
+def test_policy_on_top_of_own_tokenizer_and_mismatched_stage_one(demos, tokenizer_run, tmp_path):
+    run = tmp_path / "run"
+    common = ["--tokenizer-epochs", "2", "--steps-per-epoch", "3"]
+    assert train(demos, run, "--stage", "tokenizer", *common) == 0
+    assert train(demos, run, "--stage", "policy", *common, "--policy-epochs", "1", "--head", "mlp") == 0
+    assert json.loads((run / "config.json").read_text())["config"]["head"]["name"] == "mlp"
+    # Stage I options that differ from the tokenizer being reused are refused
+    assert train(demos, tmp_path / "other", "--stage", "policy", "--tokenizer-from", str(tokenizer_run),
+                 "--quantizer", "vq", *common) == 2
+
+
+@pytest.mark.parametrize("options, code, message", [
+    (["--fsq-levels", "8,1,5"], 2, "fsq-levels"),
+    (["--horizon", "30"], 2, "divisible"),
+    (["--execute-steps", "64"], 2, "execute-steps"),
+])
+def test_bad_options_fail_before_training(demos, tmp_path, capsys, options, code, message):
+    assert train(demos, tmp_path / "run", *options) == code
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def _dataset_without_images(root, action_dim):
+    episode = Episode(actions=np.zeros((40, action_dim)), states=np.zeros((40, 2)), images={}, task="t")
+    write_dataset([episode, episode], root, fps=10, robot_type="x", provenance={})
+    return root
+
+
+def test_alignment_needs_images(tmp_path, capsys):
+    ds = _dataset_without_images(tmp_path / "noimg", 4)
+    assert train(ds, tmp_path / "run") == 2
+    assert "no camera images" in capsys.readouterr().err
+    assert train(ds, tmp_path / "run", "--align-weight", "0", "--tokenizer-epochs", "1", "--policy-epochs", "1",
+                 "--steps-per-epoch", "1", "--val-episodes", "0") == 0
+
+
+def test_existing_run_and_action_dim_mismatch(demos, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert train(demos, run, "--stage", "tokenizer", "--tokenizer-epochs", "1", "--steps-per-epoch", "1") == 0
+    assert train(demos, run, "--stage", "tokenizer", "--tokenizer-epochs", "1") == 1
+    assert "--resume" in capsys.readouterr().err
+    other = _dataset_without_images(tmp_path / "3d", 3)
+    assert train(other, run, "--resume", "--align-weight", "0") == 1
+    assert "action dimension 3" in capsys.readouterr().err
+    assert train(demos, run, "--resume", "--quantizer", "vq") == 2
+    assert "quantizer" in capsys.readouterr().err
