@@ -30,20 +30,12 @@ def _options(args: argparse.Namespace) -> list[str]:
 
 def _simulator_task(dataset: Path, offline: bool) -> str:
     """The Meta-World task of a single-task dataset collected there, else "" (score offline)."""
-    if offline:
-        return ""
+    from arpctl.data.reader import load_info, read_tasks
     from arpctl.envs.metaworld import is_metaworld_task
-    from arpctl.fsutil import read_json
 
-    tasks_path = dataset / "meta" / "info.json"
-    if not tasks_path.is_file():
-        raise ArpctlError(f"{dataset}: not a dataset (no meta/info.json)")
-    import pyarrow.parquet as pq
-
-    tasks = pq.read_table(dataset / "meta" / "tasks.parquet").to_pylist()
-    names = [t.get("task") or t.get("__index_level_0__") for t in tasks]
-    read_json(tasks_path)
-    return names[0] if len(names) == 1 and is_metaworld_task(names[0]) else ""
+    load_info(dataset)  # a clear error for a folder that is not a dataset
+    tasks = read_tasks(dataset)
+    return tasks[0] if not offline and len(tasks) == 1 and is_metaworld_task(tasks[0]) else ""
 
 
 def _columns(args: argparse.Namespace, root: Path) -> list[Column]:
@@ -106,14 +98,17 @@ def ablate_from_args(args: argparse.Namespace) -> int:
         if args.plot:
             plot_ablation(Path(args.folder), plan, spec, cells)
         return 0
-    if args.table not in list_specs():
-        raise UsageError(f"unknown ablation table {args.table!r} (expected one of {', '.join(list_specs())}, or table)")
+    if args.table not in list_specs() and not args.table.endswith(".toml"):
+        raise UsageError(f"unknown ablation table {args.table!r} (expected one of {', '.join(list_specs())}, "
+                         "a spec file ending in .toml, or table)")
     if args.folder:
         raise UsageError(f"ablate {args.table}: unexpected argument {args.folder!r}")
     if not args.out:
         raise UsageError(f"ablate {args.table}: --out DIR is required")
     if args.seeds < 1 or args.jobs < 1:
         raise UsageError("--seeds and --jobs must be at least 1")
+    if args.table.endswith(".toml"):
+        args.table = str(Path(args.table).resolve())  # cells reload the spec from the manifest
     spec = load_spec(args.table)
     root = Path(args.out)
     if args.force and root.exists() and not args.plan:

@@ -41,6 +41,20 @@ def load_info(root: str | os.PathLike) -> dict:
     return info
 
 
+def read_tasks(root: str | os.PathLike) -> list[str]:
+    """The task strings of a dataset, by task index (meta/tasks.parquet)."""
+    path = Path(root) / "meta" / "tasks.parquet"
+    table = _read_parquet(path, ["task_index"])
+    # pandas writes the index (the task string) as a column named "task" or "__index_level_0__"
+    name = "task" if "task" in table.column_names else "__index_level_0__"
+    if name not in table.column_names:
+        raise DataError(f"{path}: column 'task' missing")
+    by_index = dict(zip(table.column("task_index").to_pylist(), table.column(name).to_pylist()))
+    if sorted(by_index) != list(range(len(by_index))):
+        raise DataError(f"{path}: task_index is not 0..{len(by_index) - 1}")
+    return [by_index[i] for i in range(len(by_index))]
+
+
 def _read_parquet(path: Path, columns: list[str] | None = None):
     import pyarrow.parquet as pq
 
@@ -152,16 +166,7 @@ class ChunkDataset:
                             f"episode_index column ({n} frames)")
 
     def _load_tasks(self) -> list[str]:
-        path = self.root / "meta" / "tasks.parquet"
-        table = _read_parquet(path, ["task_index"])
-        # pandas writes the index (the task string) as a column named "task" or "__index_level_0__"
-        name = "task" if "task" in table.column_names else "__index_level_0__"
-        if name not in table.column_names:
-            raise DataError(f"{path}: column 'task' missing")
-        by_index = dict(zip(table.column("task_index").to_pylist(), table.column(name).to_pylist()))
-        if sorted(by_index) != list(range(len(by_index))):
-            raise DataError(f"{path}: task_index is not 0..{len(by_index) - 1}")
-        return [by_index[i] for i in range(len(by_index))]
+        return read_tasks(self.root)
 
     # -- video cache ---------------------------------------------------------------------------
     def _cache_key(self) -> str:

@@ -1,0 +1,110 @@
+"""`arpctl ablate` end to end: a tiny real grid (2 variants x 2 seeds, real Meta-World evaluation)."""
+
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from arpctl.cli import main
+from mw_fixtures import TASK
+
+SPEC = """
+title = "Tiny head ablation"
+caption = "Two heads on one Stage I."
+marker_columns = []
+
+[metric]
+key = "success_rate"
+label = "Success Rate"
+unit = "%"
+higher_is_better = true
+
+[[variants]]
+name = "mlp"
+label = "MLP"
+args = ["--head", "mlp"]
+
+[[variants]]
+name = "irh"
+label = "IRH"
+args = ["--head", "irh"]
+default = true
+"""
+
+TINY_SET = [f"--set={kv}" for kv in (
+    "tokenizer.width=32", "tokenizer.encoder_layers=1", "tokenizer.decoder_layers=1", "prior.dim=32",
+    "prior.layers=1", "prior.heads=2", "vision.channels=[8,16]", "vision.visual_dim=32",
+    "vision.state_dim_hidden=16", "head.hidden=32", "head.layers=2", "align.proj_dim=16",
+    "train.batch_size=16", "train.steps_per_epoch=2")]
+
+
+@pytest.fixture(scope="module")
+def spec(tmp_path_factory):
+    path = tmp_path_factory.mktemp("spec") / "tiny.toml"
+    path.write_text(SPEC)
+    return path
+
+
+def ablate_args(spec, out, *extra):
+    return ["ablate", str(spec), "--task", TASK, "--episodes", "2", "--image-size", "32", "--seeds", "2",
+            "--out", str(out), "--tokenizer-epochs", "1", "--policy-epochs", "1", "--eval-every", "1",
+            "--eval-episodes", "1", "--no-progress", *TINY_SET, *extra]
+
+
+def model_files(root: Path) -> dict:
+    return {p: p.stat().st_mtime_ns for p in sorted(root.glob("cells/**/model.safetensors"))}
+
+
+def test_tiny_ablation_runs_and_rerun_reuses_cells(spec, tmp_path, capsys):
+    out = tmp_path / "abl"
+    assert main(ablate_args(spec, out, "--jobs", "2", "--format", "json")) == 0
+    table = json.loads(capsys.readouterr().out)
+    rows = {row["label"]: row for row in table["rows"]}
+    assert list(rows) == ["MLP", "IRH"]
+    for row in rows.values():
+        cell = row["cells"][TASK]
+        assert cell["n"] == 2 and all(0.0 <= v <= 1.0 for v in cell["values"])
+    # the second variant reused the first one's Stage I, per seed
+    for seed in (0, 1):
+        cfg = json.loads((out / "cells" / TASK / "irh" / f"seed-{seed}" / "config.json").read_text())
+        assert cfg["config"]["head"]["name"] == "irh"
+    before = model_files(out)
+    assert len(before) == 4 * 2  # 4 cells x (tokenizer + policy)
+
+    assert main(ablate_args(spec, out, "--jobs", "2", "--format", "json")) == 0
+    assert json.loads(capsys.readouterr().out) == table
+    assert model_files(out) == before  # nothing was trained again
+
+    # another budget in the same folder is refused instead of mixing results
+    assert main(ablate_args(spec, out, "--policy-epochs", "3")) == 2
+
+
+def test_plan_lines_run_as_printed(spec, tmp_path, capsys):
+    out = tmp_path / "planned"
+    assert main(ablate_args(spec, out, "--plan")) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(lines) == 4 and {line["wave"] for line in lines} == {0, 1}
+    assert all(line["finished"] is False for line in lines)
+
+    # before anything ran, the table shows every cell as missing, never as zero
+    assert main(["ablate", "table", str(out), "--format", "csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert len(rows) == 2
+    assert all(row[f"{TASK} mean"] == "" and row[f"{TASK} n"] == "0" for row in rows)
+
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    for wave in (0, 1):
+        for line in lines:
+            if line["wave"] == wave:
+                done = subprocess.run(["bash", "-c", line["command"]], env=env, capture_output=True, text=True,
+                                      timeout=600)
+                assert done.returncode == 0, done.stderr[-2000:]
+    assert main(["ablate", "table", str(out), "--format", "csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert [r["variant"] for r in rows] == ["MLP", "IRH"]
+    assert all(row[f"{TASK} n"] == "2" and 0 <= float(row[f"{TASK} mean"]) <= 1 for row in rows)
