@@ -214,7 +214,7 @@ def run_cells(cells: list[Cell], jobs: int, progress: bool = True) -> list[str]:
                 running[cell.id] = (cell, run_cell(cell, threads))
             if not running:
                 continue
-            finished_id = _wait_any(running)
+            finished_id = _wait_any(running, lambda: bar.refresh(running=_running_status(running)))
             cell, proc = running.pop(finished_id)
             if proc.returncode == 0 and cell_finished(cell):
                 done_ids.add(cell.id)
@@ -226,14 +226,27 @@ def run_cells(cells: list[Cell], jobs: int, progress: bool = True) -> list[str]:
     return failed
 
 
-def _wait_any(running: dict[str, tuple[Cell, subprocess.Popen]]) -> str:
+def _wait_any(running: dict[str, tuple[Cell, subprocess.Popen]], tick) -> str:
     import time
 
     while True:
         for cell_id, (_, proc) in running.items():
             if proc.poll() is not None:
                 return cell_id
-        time.sleep(0.2)
+        tick()
+        time.sleep(0.5)
+
+
+def _running_status(running: dict[str, tuple[Cell, subprocess.Popen]]) -> str:
+    """`variant/seed-s:stage epoch` of each running cell, from the last line of its metrics."""
+    from arpctl.runs import read_jsonl
+
+    parts = []
+    for cell, _ in running.values():
+        records = read_jsonl(cell.folder / "metrics.jsonl")
+        where = f"{records[-1]['stage']} {records[-1]['epoch']}" if records else "starting"
+        parts.append(f"{cell.variant}/seed-{cell.seed}:{where}")
+    return ", ".join(parts)
 
 
 def table_of(plan: Plan, spec: AblationSpec, cells: list[Cell]):

@@ -47,6 +47,10 @@ class Progress:
         if now - self._last_draw >= interval or (self.total and self.n >= self.total):
             self._draw(now)
 
+    def refresh(self, **postfix) -> None:
+        """Redraw (elapsed time, ETA, postfix) without counting progress: for long waits."""
+        self.update(0, **postfix)
+
     def line(self, now: float | None = None) -> str:
         now = time.monotonic() if now is None else now
         elapsed = now - self.start

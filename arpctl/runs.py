@@ -70,3 +70,21 @@ def describe_run(run_dir: Path) -> dict:
             "evaluations": {"count": len(evals),
                             "last_success_rate": evals[-1]["success_rate"] if evals else None,
                             "score_top5": top5_score([e["success_rate"] for e in evals]) if evals else None}}
+
+
+def format_run(summary: dict) -> str:
+    """The human view of describe_run(): one line per stage, then the Meta-World score."""
+    cfg = summary["config"]
+    lines = [f"{summary['run']}: {cfg['tokenizer']['quantizer']} tokenizer, "
+             f"{cfg['tokenizer']['decoder']} decoder, align weight {cfg['align']['weight']}, "
+             f"head {cfg['head']['name']}; dataset {summary['dataset']}"]
+    for stage, info in summary["stages"].items():
+        metrics = info.get("last_metrics", {})
+        shown = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items()
+                          if isinstance(v, float) and k.startswith(("val/", "success", "score")))
+        lines.append(f"  {stage}: {info['status']}" + (f" (epoch {info['epoch']}) {shown}" if "epoch" in info else ""))
+    evals = summary["evaluations"]
+    if evals["count"]:
+        lines.append(f"  meta-world: {evals['count']} evaluations, last success {evals['last_success_rate']:.1%}, "
+                     f"top-5 score {evals['score_top5']:.1%}")
+    return "\n".join(lines)

@@ -14,7 +14,7 @@ from arpctl.config import RunConfig, apply_override, to_dict
 from arpctl.errors import ArpctlError, UsageError
 from arpctl.fsutil import atomic_write_json
 from arpctl.output import print_json
-from arpctl.runs import CONFIG, read_run_config, stage_done
+from arpctl.runs import CONFIG, format_run, read_run_config, stage_done
 
 log = logging.getLogger("arpctl")
 
@@ -199,13 +199,5 @@ def train_from_args(args: argparse.Namespace) -> int:
     if args.json:
         print_json(summary)
     else:
-        print(run_dir)
-        for stage, info in summary["stages"].items():
-            metrics = info.get("last_metrics", {})
-            shown = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items()
-                              if isinstance(v, float) and k.startswith(("val/", "success", "score")))
-            print(f"  {stage}: {info['status']}" + (f" (epoch {info['epoch']}) {shown}" if "epoch" in info else ""))
-        if summary["evaluations"]["count"]:
-            ev = summary["evaluations"]
-            print(f"  meta-world: last success {ev['last_success_rate']:.1%}, top-5 score {ev['score_top5']:.1%}")
+        print(format_run(summary))
     return 0

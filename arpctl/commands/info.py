@@ -74,8 +74,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(doc)
         return 0
-    if "features" not in doc:  # a run folder: its description is nested; print it as JSON
-        print_json(doc)
+    if "features" not in doc:  # a run folder
+        from arpctl.runs import format_run
+
+        print(format_run(doc))
         return 0
     print(f"{doc['dataset']}: LeRobotDataset {doc['codebase_version']}, robot {doc['robot_type']}")
     print(f"{doc['episodes']} episodes, {doc['frames']} frames at {doc['fps']} fps, "

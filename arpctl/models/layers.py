@@ -1,6 +1,8 @@
 """Transformer building blocks shared by the tokenizer and the prior.
 
-Attention uses `F.scaled_dot_product_attention` (fused on CPU). Dropout masks are only drawn when
+Attention is written out (scores, softmax, weighted sum): for the short sequences here (8 tokens,
+32 queries) it is several times faster on a CPU than `F.scaled_dot_product_attention`, whose
+flash kernel's backward pass cost 48% of a Stage I step. Dropout masks are only drawn when
 dropout > 0 and the module is training: generating them cost QueST 44% of its Stage I CPU time.
 """
 
@@ -71,8 +73,15 @@ class Attention(nn.Module):
                 n, total = x.shape[1], k.shape[2]
                 mask = torch.ones(n, total, dtype=torch.bool, device=x.device).tril(diagonal=past)
             causal = False
-        p = self.dropout if self.training else 0.0
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p, is_causal=causal and mask is None)
+        if causal and mask is None:
+            mask = torch.ones(q.shape[2], k.shape[2], dtype=torch.bool, device=x.device).tril()
+        scores = (q @ k.transpose(-2, -1)) * (q.shape[-1] ** -0.5)
+        if mask is not None:
+            scores = scores.masked_fill(~mask, float("-inf"))
+        weights = scores.softmax(dim=-1)
+        if self.dropout > 0 and self.training:
+            weights = F.dropout(weights, self.dropout)
+        y = weights @ v
         b, h, n, dh = y.shape
         return self.out(y.transpose(1, 2).reshape(b, n, h * dh))
 
