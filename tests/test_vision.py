@@ -86,7 +86,7 @@ def test_vision_encoder_learns_where_a_dot_is():
         loss.backward()
         opt.step()
     with torch.no_grad():
-        assert (enc(val_img) - val_pos).pow(2).mean() < 0.2 * baseline
+        assert (enc(val_img) - val_pos).pow(2).mean() < 0.05 * baseline
 
 
 def test_observation_tokens_layout_and_visual_is_the_current_frame():
