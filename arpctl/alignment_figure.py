@@ -74,7 +74,7 @@ def plot_core_tsne(root: Path, cells) -> dict[str, float] | None:
             return None
         chosen[label] = cell
     pairs = {label: shared_space(*cell_embeddings(cell.folder)) for label, cell in chosen.items()}
-    ratios = plot_alignment_tsne(pairs, root / "tsne.png", force=True)
+    ratios = plot_alignment_tsne(pairs, root / "tsne.png")
     atomic_write_json(root / "tsne.json", {"paired_over_unpaired_distance": ratios,
                                            "cells": {label: cell.id for label, cell in chosen.items()}})
     log.info("t-SNE: %s (paired/unpaired distance: %s)", root / "tsne.png",
