@@ -35,7 +35,7 @@ OFFLINE = "offline.json"
 # Training budgets (epochs) and the evaluation protocol. "paper": 20 episodes per evaluation,
 # evaluated regularly over training, top-5 score. "small": minutes per cell on a laptop CPU.
 BUDGETS = {
-    "small": {"tokenizer_epochs": 30, "policy_epochs": 30, "eval_every": 10, "eval_episodes": 10},
+    "small": {"tokenizer_epochs": 40, "policy_epochs": 40, "eval_every": 10, "eval_episodes": 10},
     "paper": {"tokenizer_epochs": 100, "policy_epochs": 100, "eval_every": 10, "eval_episodes": 20},
 }
 # Stage I options: cells agreeing on all of these (and on the seed) can share one tokenizer

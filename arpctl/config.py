@@ -113,10 +113,12 @@ class TrainConfig:
     seed: int = 0
     history: int = 1                  # h observation frames
     batch_size: int = 64
-    tokenizer_epochs: int = 40
-    policy_epochs: int = 60
+    # 10 demos make ~10 steps an epoch: these budgets are ~1,000 steps a stage (measured: 80 Stage I
+    # epochs halve the reconstruction error of 20; Stage II at lr 1e-3 for 100 epochs refines, 3e-4 for 30 did not)
+    tokenizer_epochs: int = 100
+    policy_epochs: int = 100
     lr: float = 1e-3
-    policy_lr: float = 3e-4
+    policy_lr: float = 1e-3
     weight_decay: float = 1e-4
     min_lr_ratio: float = 0.1         # cosine to lr * ratio
     grad_clip: float = 1.0

@@ -73,7 +73,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s1.add_argument("--align-temperature", type=float, help="tau [0.1]")
     s1.add_argument("--horizon", type=int, help="actions per chunk H [32]")
     s1.add_argument("--downsample", type=int, help="actions per token [4]")
-    s1.add_argument("--tokenizer-epochs", type=int, help="[40]")
+    s1.add_argument("--tokenizer-epochs", type=int, help="[100]")
     s1.add_argument("--lr", type=float, help="Stage I learning rate [1e-3]")
 
     s2 = p.add_argument_group("Stage II (prior and refinement head)")
@@ -86,8 +86,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--lambda-t0", type=float, help="midpoint t0 (epochs) of lambda(n) [5]")
     s2.add_argument("--top-k", type=int, help="sample tokens from the top k; 0 = greedy [0]")
     s2.add_argument("--temperature", type=float, help="sampling temperature [1.0]")
-    s2.add_argument("--policy-epochs", type=int, help="[60]")
-    s2.add_argument("--policy-lr", type=float, help="Stage II learning rate [3e-4]")
+    s2.add_argument("--policy-epochs", type=int, help="[100]")
+    s2.add_argument("--policy-lr", type=float, help="Stage II learning rate [1e-3]")
 
     c = p.add_argument_group("data, schedule and evaluation")
     c.add_argument("--history", type=int, help="observation frames h [1]")
