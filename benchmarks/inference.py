@@ -75,24 +75,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer repeats")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (a robot's control loop: 1) [1]")
-    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--image-sizes", type=int, nargs="+", default=[128, 64],
+                        help="camera resolutions to time (QueST: 128; arpctl's demo and quality runs: 64)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     repeats = 20 if args.quick else 100
-    results = {}
-    for head, overrides in HEADS:
-        label = {"irh": "irh-2", "ddpm": "ddpm-100", "flow": "flow-10"}.get(head, head)
-        results[label] = profile(make_policy(head, overrides, args.image_size), repeats)
-    arp = results["irh-2"]["step"]["median_ms"]
-    out = {
-        "benchmark": "inference", "threads": args.threads, "image_size": args.image_size, "repeats": repeats,
-        "heads": results,
-        "arp_step_ms": arp, "goal_ms": 10.0, "meets_goal": arp < 10.0,
-        "irh_overhead_ms": round(arp - results["none"]["step"]["median_ms"], 3),
-        "kv_cache_speedup": round(results["irh-2"]["tokens_no_cache"]["median_ms"]
-                                  / results["irh-2"]["tokens_kv_cache"]["median_ms"], 2),
-        "reference_quest_replan_ms": 56.0,
-    }
+    by_size = {}
+    for size in args.image_sizes:
+        results = {}
+        for head, overrides in HEADS:
+            label = {"irh": "irh-2", "ddpm": "ddpm-100", "flow": "flow-10"}.get(head, head)
+            results[label] = profile(make_policy(head, overrides, size), repeats)
+        arp = results["irh-2"]["step"]["median_ms"]
+        by_size[str(size)] = {
+            "heads": results, "arp_step_ms": arp, "meets_goal": arp < 10.0,
+            "irh_overhead_ms": round(arp - results["none"]["step"]["median_ms"], 3),
+            "kv_cache_speedup": round(results["irh-2"]["tokens_no_cache"]["median_ms"]
+                                      / results["irh-2"]["tokens_kv_cache"]["median_ms"], 2),
+        }
+    out = {"benchmark": "inference", "threads": args.threads, "repeats": repeats, "goal_ms": 10.0,
+           "reference_quest_replan_ms": 56.0, "image_sizes": by_size}
     print(json.dumps(out, indent=2))
 
 

@@ -194,7 +194,7 @@ class ARPPolicy(nn.Module):
                 **{f"head_{k}": v for k, v in head_logs.items()}}
         return loss, logs
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(self, batch: dict, generator: torch.Generator | None = None, greedy: bool = False) -> dict:
         """Sample token chunks, decode and refine; normalised units, for evaluation and acting."""
         cfg = self.cfg.prior
@@ -206,7 +206,7 @@ class ARPPolicy(nn.Module):
         refined = base + self.head.sample(cond.float(), base, generator=generator)
         return {"tokens": tokens, "base": base, "refined": refined}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, batch: dict, generator: torch.Generator | None = None) -> np.ndarray:
         """(B, H, action_dim) action chunks in the dataset's units."""
         refined = self.predict(batch, generator)["refined"]
