@@ -108,3 +108,21 @@ def test_plan_lines_run_as_printed(spec, tmp_path, capsys):
     rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
     assert [r["variant"] for r in rows] == ["MLP", "IRH"]
     assert all(row[f"{TASK} n"] == "2" and 0 <= float(row[f"{TASK} mean"]) <= 1 for row in rows)
+
+
+def test_offline_ablation_on_a_dataset_reports_action_error(spec, tmp_path, capsys):
+    from mw_fixtures import collect_demos
+
+    demos = collect_demos(tmp_path, episodes=3)
+    out = tmp_path / "offline"
+    args = ["ablate", str(spec), "--dataset", str(demos), "--offline", "--seeds", "1", "--out", str(out),
+            "--tokenizer-epochs", "1", "--policy-epochs", "1", "--no-progress", *TINY_SET, "--format", "json"]
+    assert main(args) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert "lower is better" in table["caption"]
+    for row in table["rows"]:
+        cell = row["cells"][demos.name]
+        assert cell["n"] == 1 and cell["mean"] > 0  # an L1 error on the held-out episode
+    offline = json.loads((out / "cells" / demos.name / "irh" / "seed-0" / "offline.json").read_text())
+    assert offline["episodes"] == [2] and offline["refined_l1"] == pytest.approx(
+        table["rows"][1]["cells"][demos.name]["mean"])
