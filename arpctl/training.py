@@ -178,7 +178,9 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
                            cfg.train.lr, progress)
 
     def validate(epoch: int) -> dict:
-        ids = split.val if len(split.val) else split.train[:: max(1, len(split.train) // 512)]
+        # without held-out episodes, report on a fixed spread of 256 training samples (cheap, comparable)
+        ids = split.val if len(split.val) else split.train[np.linspace(0, len(split.train) - 1,
+                                                                       min(256, len(split.train))).astype(int)]
         return evaluate_in_batches(model.evaluate, ds, ids, 256)
 
     trainer.run(lambda batch, epoch: model.loss(batch), validate)
