@@ -130,7 +130,9 @@ class TrainConfig:
     eval_every: int = 0               # epochs between Meta-World evaluations (0 = off)
     eval_episodes: int = 20
     eval_task: str = ""
-    execute_steps: int = 8            # actions executed per chunk before re-planning
+    # actions executed per chunk before re-planning (QueST: 8; measured on drawer-open-v3, same 20
+    # seeds, same run: 4 succeeded 75%, 8 succeeded 50%: closing the loop sooner corrects drift)
+    execute_steps: int = 4
 
 
 @dataclass

@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", help="Meta-World task [the run's task when it has one]")
     p.add_argument("--episodes", type=int, default=20, help="[20]")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (episodes use fresh object positions) [0]")
-    p.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [run's, 8]")
+    p.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [the run's, 4]")
     p.add_argument("--video", nargs="?", const="", metavar="DIR",
                    help="save rollouts as mp4 (in DIR, default RUN/videos)")
     p.add_argument("--all-episodes", action="store_true",

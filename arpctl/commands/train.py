@@ -99,7 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--eval-every", type=int, help="Meta-World evaluation every N policy epochs; 0 = off [0]")
     c.add_argument("--eval-episodes", type=int, help="[20]")
     c.add_argument("--eval-task", help="Meta-World task to evaluate on [the dataset's task]")
-    c.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [8]")
+    c.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [4]")
 
 
 def run(args: argparse.Namespace) -> int:
