@@ -197,6 +197,16 @@ def _cell_parts(cell: Cell, col: Column) -> tuple[str, str] | None:
     return _number(cell.mean, col.unit, 4), std
 
 
+def _cell_text(cell: Cell, col: Column, missing: str, bold: str, plus_minus: str) -> str:
+    """`mean ± std` of a cell in one output format; `bold` is a format string for the best mean."""
+    parts = _cell_parts(cell, col)
+    if parts is None:
+        return missing
+    mean, std = parts
+    mean = bold.format(mean) if cell.best else mean
+    return f"{mean}{plus_minus}{std}" if std else mean
+
+
 def _markdown(table: AblationTable) -> str:
     cells = table.cells()
     cols = table.display_columns
@@ -205,15 +215,7 @@ def _markdown(table: AblationTable) -> str:
     lines = [f"**{table.title}**", "", _md_row(map(_md_escape, header)), _md_row(align)]
     for row in table.rows:
         out = [_md_escape(row)] + ["✓" if table.markers[row][m] else "×" for m in table.marker_columns]
-        for col in cols:
-            cell = cells[row, col.name]
-            parts = _cell_parts(cell, col)
-            if parts is None:
-                out.append("—")
-                continue
-            mean, std = parts
-            mean = f"**{mean}**" if cell.best else mean
-            out.append(f"{mean} ± {std}" if std else mean)
+        out += [_cell_text(cells[row, col.name], col, "—", "**{}**", " ± ") for col in cols]
         lines.append(_md_row(out))
     if table.caption:
         lines += ["", table.caption]
@@ -296,15 +298,7 @@ def _latex(table: AblationTable) -> str:
     for row in table.rows:
         out = [latex_escape(row)]
         out += [r"$\checkmark$" if table.markers[row][m] else r"$\times$" for m in table.marker_columns]
-        for col in cols:
-            cell = cells[row, col.name]
-            parts = _cell_parts(cell, col)
-            if parts is None:
-                out.append("---")
-                continue
-            mean, std = parts
-            mean = rf"\textbf{{{mean}}}" if cell.best else mean
-            out.append(rf"{mean} $\pm$ {std}" if std else mean)
+        out += [_cell_text(cells[row, col.name], col, "---", r"\textbf{{{}}}", r" $\pm$ ") for col in cols]
         lines.append(" & ".join(out) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
     return "\n".join(lines) + "\n"
