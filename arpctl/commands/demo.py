@@ -22,8 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=2, help="cells trained at once [2]")
     p.add_argument("--episodes", type=int, default=10, help="scripted demos [10]")
     p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
-    p.add_argument("--tokenizer-epochs", type=int, default=40, help="[40]")
-    p.add_argument("--policy-epochs", type=int, default=40, help="[40]")
+    # measured: 40+40 epochs took 12 min 52 s on 2 cores; 30+30 leaves headroom for a slower laptop
+    p.add_argument("--tokenizer-epochs", type=int, default=30, help="[30]")
+    p.add_argument("--policy-epochs", type=int, default=30, help="[30]")
     p.add_argument("--eval-every", type=int, default=10, help="policy epochs between evaluations [10]")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation [10]")
     p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown")
