@@ -24,7 +24,3 @@ class UsageError(ArpctlError):
 class DataError(ArpctlError):
     """A dataset or recording that cannot be read as expected."""
 
-
-def where(path, field=None) -> str:
-    """`file` or `file: field`, the prefix of every data error message."""
-    return f"{path}: {field}" if field else str(path)

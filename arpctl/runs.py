@@ -15,10 +15,6 @@ CONFIG = "config.json"
 STAGES = ("tokenizer", "policy")
 
 
-def is_run(path: Path) -> bool:
-    return (Path(path) / CONFIG).is_file()
-
-
 def read_run_config(run_dir: Path) -> tuple[RunConfig, DatasetMeta, dict]:
     """(config, dataset meta, the whole config.json document) of a run folder."""
     path = Path(run_dir) / CONFIG
