@@ -11,6 +11,7 @@ Meta-World protocol). Goal: at least the paper's Easy-group average (91.5%).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import sys
@@ -18,12 +19,18 @@ import tempfile
 import time
 from pathlib import Path
 
-from arpctl.cli import main as arpctl
+from arpctl.cli import main as _arpctl_main
 
 TASKS = ["reach-v3", "drawer-open-v3", "button-press-topdown-v3"]
 PAPER_EASY = 0.915
 # the plain behaviour-cloning baseline measured on this kind of machine (REFERENCE.md), seed 0
 BC_BASELINE = {"reach-v3": 0.25, "drawer-open-v3": 0.95, "button-press-topdown-v3": 1.0}
+
+
+def arpctl(argv: list[str]) -> int:
+    """Run an arpctl command in-process; its stdout goes to stderr so ours stays one JSON document."""
+    with contextlib.redirect_stdout(sys.stderr):
+        return _arpctl_main(argv)
 
 
 def run_cell(work: Path, task: str, seed: int, args) -> dict:
