@@ -10,7 +10,7 @@ import sys
 
 from arpctl import __version__
 from arpctl.commands import COMMANDS
-from arpctl.errors import EXIT_INTERRUPTED, ArpctlError
+from arpctl.util.errors import EXIT_INTERRUPTED, ArpctlError
 
 log = logging.getLogger("arpctl")
 

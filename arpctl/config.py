@@ -11,7 +11,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 @dataclass

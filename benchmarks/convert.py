@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from arpctl.fsutil import atomic_write_json
+from arpctl.util.fsutil import atomic_write_json
 
 CAMERAS = ("/camera/front/image_raw/compressed", "/camera/wrist/image_raw/compressed")
 RECIPE = f"""

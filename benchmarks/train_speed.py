@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from arpctl.config import TokenizerConfig  # noqa: E402
-from arpctl.fsutil import atomic_write_json  # noqa: E402
+from arpctl.util.fsutil import atomic_write_json  # noqa: E402
 from arpctl.models.tokenizer import SkillTokenizer  # noqa: E402
 
 # pairlab/QueST's SkillVAE train step, measured on this kind of machine (shared/REFERENCE.md)

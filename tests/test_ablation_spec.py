@@ -1,7 +1,7 @@
 import pytest
 
-from arpctl.ablation_spec import SPEC_DIR, list_specs, load_spec
-from arpctl.errors import UsageError
+from arpctl.ablate.specs import SPEC_DIR, list_specs, load_spec
+from arpctl.util.errors import UsageError
 
 
 def test_all_four_paper_tables_are_listed():

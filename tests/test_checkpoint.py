@@ -4,8 +4,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from arpctl.checkpoint import load_stage, save_stage, stage_state
-from arpctl.errors import ArpctlError
+from arpctl.train.checkpoint import load_stage, save_stage, stage_state
+from arpctl.util.errors import ArpctlError
 
 
 def _model_and_opt(seed=0):
@@ -52,7 +52,7 @@ def test_crash_while_saving_keeps_the_previous_checkpoint(tmp_path, monkeypatch)
     model, opt = _model_and_opt()
     save_stage(tmp_path / "stage", model, opt, {"epoch": 1, "step": 3, "done": False})
 
-    import arpctl.checkpoint as checkpoint
+    import arpctl.train.checkpoint as checkpoint
 
     def boom(*args, **kwargs):
         raise KeyboardInterrupt

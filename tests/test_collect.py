@@ -9,7 +9,7 @@ import pytest
 from arpctl.cli import main
 from arpctl.data.reader import ChunkDataset
 from arpctl.envs.metaworld import MetaWorldEnv
-from arpctl.errors import ArpctlError, UsageError
+from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.sources.metaworld import EXTRA_STEPS, collect_metaworld, expert_policy, record_demo
 
 

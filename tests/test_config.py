@@ -1,7 +1,7 @@
 import pytest
 
 from arpctl.config import RunConfig, apply_override, from_dict, to_dict
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 def test_override_parses_types():

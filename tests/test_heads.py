@@ -3,7 +3,7 @@ import torch
 import torch.nn.functional as F
 
 from arpctl.config import HeadConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.heads import HEADS, build_head
 
 B, C, H, D = 32, 12, 8, 2

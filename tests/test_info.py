@@ -36,10 +36,10 @@ def test_dataset_human(dataset, capsys):
 
 
 def test_run_folder_uses_describe_run(tmp_path, capsys, monkeypatch):
-    import arpctl.runs
+    import arpctl.train.run_folder
 
     (tmp_path / "config.json").write_text("{}")
-    monkeypatch.setattr(arpctl.runs, "describe_run", lambda path: {"run": str(path), "stages": {}})
+    monkeypatch.setattr(arpctl.train.run_folder, "describe_run", lambda path: {"run": str(path), "stages": {}})
     assert main(["info", str(tmp_path), "--json"]) == 0
     assert json.loads(capsys.readouterr().out) == {"run": str(tmp_path), "stages": {}}
 

@@ -8,7 +8,7 @@ import pytest
 
 from arpctl.data.episode import Episode
 from arpctl.data.lerobot import write_dataset
-from arpctl.errors import ArpctlError, DataError
+from arpctl.util.errors import ArpctlError, DataError
 
 
 def make_episode(length, task="reach-v3", seed=0, size=32, cameras=("corner2",)):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 from arpctl.sources.libero import (ACTION_NAMES, STATE_NAMES, count_demos, instruction_from_filename,
                                    read_libero)
 from fixtures import MARKER, frame_grey, write_libero

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 from arpctl.sources.mcap import McapSource, find_bags, resample, split_points
 from arpctl.sources.recipe import load_recipe
 from fixtures import (MARKER, at_ns, grey_of, mcap_file, ordinal_of, truncate, write_bag,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from arpctl.envs.metaworld import MetaWorldEnv
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 def not_blank(image):
@@ -110,7 +110,7 @@ def test_step_without_render():
 
 
 def test_black_frames_are_an_error(monkeypatch):
-    from arpctl.errors import ArpctlError
+    from arpctl.util.errors import ArpctlError
 
     with MetaWorldEnv("reach-v3", seed=0, image_size=16) as env:
         monkeypatch.setattr(env._renderer, "render", lambda data, camera: np.zeros((16, 16, 3), np.uint8))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from arpctl.config import TokenizerConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.quantizers import FSQ, QUANTIZERS, VQ, build_quantizer, codebook_usage
 
 SMALL = dict(fsq_levels=(8, 5, 5, 5), vq_codebook_size=64, vq_dim=8, lfq_bits=6)

@@ -10,7 +10,7 @@ import pytest
 from arpctl.data import reader
 from arpctl.data.lerobot import write_dataset
 from arpctl.data.reader import ChunkDataset
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 from tests.test_lerobot_writer import make_episode
 
 LENGTHS = (9, 5, 7)

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 from arpctl.sources.recipe import load_recipe
 
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"

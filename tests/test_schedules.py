@@ -2,8 +2,8 @@ import math
 
 import pytest
 
-from arpctl.errors import UsageError
-from arpctl.schedules import cosine_lr, refine_weight
+from arpctl.util.errors import UsageError
+from arpctl.train.schedules import cosine_lr, refine_weight
 
 
 @pytest.mark.parametrize("epoch, k, t0, expected", [

@@ -6,9 +6,9 @@ import re
 
 import pytest
 
-from arpctl.ablation_spec import load_spec
-from arpctl.errors import ArpctlError, UsageError
-from arpctl.tables import AVERAGE, AblationTable, Column, paper_table, render, summarise, table_for_spec
+from arpctl.ablate.specs import load_spec
+from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.ablate.tables import AVERAGE, AblationTable, Column, paper_table, render, summarise, table_for_spec
 
 
 def success_table(a: str = "A", **kwargs) -> AblationTable:

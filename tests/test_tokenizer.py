@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from arpctl.config import TokenizerConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.models.tokenizer import SkillTokenizer
 from arpctl.quantizers import QUANTIZERS
 

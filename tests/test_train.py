@@ -71,7 +71,7 @@ def test_same_seed_same_weights_and_resume_is_exact(demos, tmp_path, monkeypatch
         assert_same_weights(tmp_path / "a" / stage, tmp_path / "b" / stage)
 
     # interrupt a third run in the middle of its second policy epoch, then resume it
-    import arpctl.training as training
+    import arpctl.train.loop as training
 
     real, calls = training.to_tensors, {"n": 0}
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from arpctl.config import VisionConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.models.observation import ObservationEncoder
 from arpctl.models.vision import ImageAugmentation, VisionEncoder
 

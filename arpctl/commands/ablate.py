@@ -48,6 +48,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arpctl.ablate_run import ablate_from_args
+    from arpctl.ablate.driver import ablate_from_args
 
     return ablate_from_args(args)

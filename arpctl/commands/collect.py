@@ -33,8 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arpctl.errors import UsageError
-    from arpctl.output import format_table, print_json
+    from arpctl.util.errors import UsageError
+    from arpctl.util.output import format_table, print_json
     from arpctl.sources.metaworld import collect_metaworld
 
     tasks = [t.strip() for value in args.task for t in value.split(",") if t.strip()]

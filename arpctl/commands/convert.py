@@ -46,8 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from arpctl.data.lerobot import write_dataset
-    from arpctl.fsutil import check_output_free
-    from arpctl.output import print_json
+    from arpctl.util.fsutil import check_output_free
+    from arpctl.util.output import print_json
 
     check_output_free(args.out, args.force)  # before minutes of reading, not after
     if args.source == "libero":
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _with_progress(episodes: Iterable, total: int | None, unit: str) -> Iterator:
-    from arpctl.progress import Progress
+    from arpctl.util.progress import Progress
 
     with Progress(total, "convert", unit=unit) as bar:
         for episode in episodes:

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from arpctl.ablate_run import ablate_from_args
+    from arpctl.ablate.driver import ablate_from_args
 
     log = logging.getLogger("arpctl")
     out = Path(args.out)

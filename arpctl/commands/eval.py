@@ -31,6 +31,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arpctl.evaluation import evaluate_run
+    from arpctl.evaluate.driver import evaluate_run
 
     return evaluate_run(args)

@@ -23,7 +23,7 @@ def describe_dataset(root: Path) -> dict:
     import pyarrow.parquet as pq
 
     from arpctl.data.reader import load_info
-    from arpctl.errors import DataError
+    from arpctl.util.errors import DataError
 
     info = load_info(root)
     tasks_path = root / "meta" / "tasks.parquet"
@@ -59,14 +59,14 @@ def _fmt(values) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arpctl.errors import ArpctlError
-    from arpctl.output import format_table, print_json
+    from arpctl.util.errors import ArpctlError
+    from arpctl.util.output import format_table, print_json
 
     path = Path(args.path)
     if (path / "meta" / "info.json").is_file():
         doc = describe_dataset(path)
     elif (path / "config.json").is_file():
-        from arpctl.runs import describe_run
+        from arpctl.train.run_folder import describe_run
 
         doc = describe_run(path)
     else:
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         print_json(doc)
         return 0
     if "features" not in doc:  # a run folder
-        from arpctl.runs import format_run
+        from arpctl.train.run_folder import format_run
 
         print(format_run(doc))
         return 0

@@ -103,6 +103,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arpctl.train_run import train_from_args
+    from arpctl.train.driver import train_from_args
 
     return train_from_args(args)

@@ -19,8 +19,8 @@ from arpctl import __version__
 from arpctl.data.episode import ACTION, IMAGE_PREFIX, STATE, Episode
 from arpctl.data.stats import ImageStats, to_json, vector_stats
 from arpctl.data.video import VideoWriter
-from arpctl.errors import DataError
-from arpctl.fsutil import atomic_dir, atomic_write_json
+from arpctl.util.errors import DataError
+from arpctl.util.fsutil import atomic_dir, atomic_write_json
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000

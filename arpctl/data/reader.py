@@ -16,7 +16,7 @@ import numpy as np
 from arpctl.data.episode import ACTION, IMAGE_PREFIX, STATE
 from arpctl.data.stats import from_json
 from arpctl.data.video import decode_video
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 
 CACHE_DIRNAME = ".arpctl_cache"
 REQUIRED_INFO = ("codebase_version", "fps", "features", "total_episodes", "total_frames",

@@ -13,7 +13,7 @@ from typing import Callable
 
 import numpy as np
 
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 
 CODEC = "libx264"
 PIX_FMT = "yuv420p"

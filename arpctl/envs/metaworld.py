@@ -18,7 +18,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from arpctl.errors import ArpctlError, UsageError  # noqa: E402
+from arpctl.util.errors import ArpctlError, UsageError  # noqa: E402
 
 # PyOpenGL logs "No OpenGL_accelerate module loaded" at INFO, which the CLI would show.
 logging.getLogger("OpenGL").setLevel(logging.WARNING)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from arpctl.config import HeadConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.heads.base import RefinementHead
 from arpctl.heads.ddpm import DDPMHead
 from arpctl.heads.flow import FlowHead

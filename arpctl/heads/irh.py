@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from arpctl.config import HeadConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.heads.base import RefinementHead, ResidualNet, gaussian_like
 
 

@@ -11,7 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 def projector(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:

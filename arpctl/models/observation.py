@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 
 from arpctl.config import VisionConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.models.vision import VisionEncoder
 
 

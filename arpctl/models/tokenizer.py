@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 
 from arpctl.config import TokenizerConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.models.layers import Block, sinusoidal_positions
 from arpctl.quantizers import QuantizerOutput, build_quantizer
 

@@ -11,7 +11,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from arpctl.config import VisionConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 def to_float_image(images: torch.Tensor) -> torch.Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Callable
 
 from arpctl.config import TokenizerConfig
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.quantizers.base import Quantizer, QuantizerOutput, codebook_usage
 from arpctl.quantizers.fsq import FSQ
 from arpctl.quantizers.lfq import LFQ

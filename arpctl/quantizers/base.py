@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 @dataclass

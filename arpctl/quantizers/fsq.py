@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.quantizers.base import Quantizer, QuantizerOutput, codebook_usage
 
 

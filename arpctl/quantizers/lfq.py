@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 from arpctl.quantizers.base import Quantizer, QuantizerOutput, codebook_usage
 
 

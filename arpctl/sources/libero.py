@@ -15,7 +15,7 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from arpctl.data.episode import Episode
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 
 FPS = 20
 ROBOT_TYPE = "panda"

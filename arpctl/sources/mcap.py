@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from arpctl.data.episode import Episode
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 from arpctl.sources.recipe import ActionSpec, CameraSpec, Recipe
 
 IMAGE = "sensor_msgs/msg/Image"

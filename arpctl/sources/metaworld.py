@@ -18,7 +18,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from arpctl.data.episode import Episode
-from arpctl.errors import ArpctlError, UsageError
+from arpctl.util.errors import ArpctlError, UsageError
 
 log = logging.getLogger("arpctl")
 
@@ -133,8 +133,8 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
     Returns the writer's summary plus failed (per task), seconds and demos_per_s.
     """
     from arpctl.data.lerobot import write_dataset
-    from arpctl.fsutil import check_output_free
-    from arpctl.progress import Progress
+    from arpctl.util.fsutil import check_output_free
+    from arpctl.util.progress import Progress
 
     tasks = [tasks] if isinstance(tasks, str) else list(dict.fromkeys(tasks))
     if not tasks:

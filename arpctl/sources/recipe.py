@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from arpctl.errors import DataError
+from arpctl.util.errors import DataError
 
 TIME_BASES = ("log", "header")
 ON_STALE = ("drop", "end")

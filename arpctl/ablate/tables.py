@@ -24,10 +24,10 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
-from arpctl.errors import ArpctlError, UsageError
+from arpctl.util.errors import ArpctlError, UsageError
 
 if TYPE_CHECKING:
-    from arpctl.ablation_spec import AblationSpec
+    from arpctl.ablate.specs import AblationSpec
 
 FORMATS = ("markdown", "csv", "json", "latex")
 AVERAGE = "Avg."

@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from arpctl.checkpoint import stage_state
+from arpctl.train.checkpoint import stage_state
 from arpctl.config import RunConfig, from_dict
-from arpctl.errors import ArpctlError
-from arpctl.fsutil import read_json
+from arpctl.util.errors import ArpctlError
+from arpctl.util.fsutil import read_json
 from arpctl.data.meta import DatasetMeta
 
 CONFIG = "config.json"
@@ -47,7 +47,7 @@ def read_jsonl(path: Path) -> list[dict]:
 
 
 def describe_run(run_dir: Path) -> dict:
-    from arpctl.rollout import EVAL_FILE, top5_score
+    from arpctl.evaluate.rollout import EVAL_FILE, top5_score
 
     run_dir = Path(run_dir)
     cfg, meta, doc = read_run_config(run_dir)

@@ -15,9 +15,9 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from arpctl.errors import UsageError
-from arpctl.fsutil import atomic_write_bytes
-from arpctl.progress import Progress
+from arpctl.util.errors import UsageError
+from arpctl.util.fsutil import atomic_write_bytes
+from arpctl.util.progress import Progress
 
 EVAL_FILE = "eval.jsonl"
 # evaluation seeds start far from the seeds demos are collected on, so no episode is a training one

@@ -8,10 +8,10 @@ import shutil
 import sys
 from pathlib import Path
 
-from arpctl.ablation import (Column, Plan, build_cells, describe_failures, dump_plan, load_ablation,
+from arpctl.ablate.cells import (Column, Plan, build_cells, describe_failures, dump_plan, load_ablation,
                              run_cells, save_plan, table_of)
-from arpctl.ablation_spec import list_specs, load_spec
-from arpctl.errors import ArpctlError, UsageError
+from arpctl.ablate.specs import list_specs, load_spec
+from arpctl.util.errors import ArpctlError, UsageError
 
 log = logging.getLogger("arpctl")
 
@@ -67,15 +67,15 @@ def _collect(columns: list[Column], args: argparse.Namespace) -> None:
 
 
 def print_table(plan: Plan, spec, cells, fmt: str) -> None:
-    from arpctl.tables import render
+    from arpctl.ablate.tables import render
 
     sys.stdout.write(render(table_of(plan, spec, cells), fmt).rstrip("\n") + "\n")
     sys.stdout.flush()
 
 
 def plot_ablation(root: Path, plan: Plan, spec, cells) -> None:
-    from arpctl.ablation import cell_finished
-    from arpctl.plots import plot_training_curves
+    from arpctl.ablate.cells import cell_finished
+    from arpctl.train.curves import plot_training_curves
 
     finished = {c.id: c.folder for c in cells if cell_finished(c)}
     if not finished:
@@ -84,7 +84,7 @@ def plot_ablation(root: Path, plan: Plan, spec, cells) -> None:
     plot_training_curves(finished, root / "curves.png")
     log.info("training curves: %s", root / "curves.png")
     if spec.name == "core":
-        from arpctl.alignment_figure import plot_core_tsne
+        from arpctl.ablate.figures import plot_core_tsne
 
         plot_core_tsne(root, cells)
 

@@ -18,13 +18,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from arpctl.checkpoint import load_stage, save_stage, stage_state
+from arpctl.train.checkpoint import load_stage, save_stage, stage_state
 from arpctl.config import RunConfig
-from arpctl.fsutil import atomic_write_bytes
+from arpctl.util.fsutil import atomic_write_bytes
 from arpctl.data.meta import DatasetMeta
 from arpctl.models.policy import ARPPolicy, SkillModel, to_tensors
-from arpctl.progress import Progress
-from arpctl.schedules import cosine_lr, refine_weight
+from arpctl.util.progress import Progress
+from arpctl.train.schedules import cosine_lr, refine_weight
 
 log = logging.getLogger("arpctl")
 

@@ -22,10 +22,10 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from arpctl.ablation_spec import AblationSpec, load_spec
-from arpctl.errors import ArpctlError, UsageError
-from arpctl.fsutil import atomic_write_json, read_json
-from arpctl.progress import Progress
+from arpctl.ablate.specs import AblationSpec, load_spec
+from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.fsutil import atomic_write_json, read_json
+from arpctl.util.progress import Progress
 
 log = logging.getLogger("arpctl")
 
@@ -130,7 +130,7 @@ def build_cells(plan: Plan, spec: AblationSpec, root: Path) -> list[Cell]:
 
 
 def cell_finished(cell: Cell) -> bool:
-    from arpctl.runs import stage_done
+    from arpctl.train.run_folder import stage_done
 
     if not stage_done(cell.folder, "policy"):
         return False
@@ -139,8 +139,8 @@ def cell_finished(cell: Cell) -> bool:
 
 def cell_result(cell: Cell) -> float | None:
     """The cell's number for the table: top-5 success score, or the offline refined-action L1."""
-    from arpctl.rollout import EVAL_FILE, top5_score
-    from arpctl.runs import read_jsonl
+    from arpctl.evaluate.rollout import EVAL_FILE, top5_score
+    from arpctl.train.run_folder import read_jsonl
 
     if not cell_finished(cell):
         return None
@@ -239,7 +239,7 @@ def _wait_any(running: dict[str, tuple[Cell, subprocess.Popen]], tick) -> str:
 
 def _running_status(running: dict[str, tuple[Cell, subprocess.Popen]]) -> str:
     """`variant/seed-s:stage epoch` of each running cell, from the last line of its metrics."""
-    from arpctl.runs import read_jsonl
+    from arpctl.train.run_folder import read_jsonl
 
     parts = []
     for cell, _ in running.values():
@@ -250,7 +250,7 @@ def _running_status(running: dict[str, tuple[Cell, subprocess.Popen]]) -> str:
 
 
 def table_of(plan: Plan, spec: AblationSpec, cells: list[Cell]):
-    from arpctl.tables import Column as TableColumn, table_for_spec
+    from arpctl.ablate.tables import Column as TableColumn, table_for_spec
 
     values: dict[tuple[str, str], list[float]] = {}
     for cell in cells:

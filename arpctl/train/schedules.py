@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
 
 def refine_weight(epoch: float, k: float, t0: float) -> float:

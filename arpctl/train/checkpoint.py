@@ -14,8 +14,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from arpctl.errors import ArpctlError
-from arpctl.fsutil import atomic_dir, read_json
+from arpctl.util.errors import ArpctlError
+from arpctl.util.fsutil import atomic_dir, read_json
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:

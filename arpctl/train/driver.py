@@ -11,10 +11,10 @@ import torch
 
 from arpctl import __version__
 from arpctl.config import RunConfig, apply_override, to_dict
-from arpctl.errors import ArpctlError, UsageError
-from arpctl.fsutil import atomic_write_json
-from arpctl.output import print_json
-from arpctl.runs import CONFIG, format_run, read_run_config, stage_done
+from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.fsutil import atomic_write_json
+from arpctl.util.output import print_json
+from arpctl.train.run_folder import CONFIG, format_run, read_run_config, stage_done
 
 log = logging.getLogger("arpctl")
 
@@ -123,8 +123,8 @@ def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
         shutil.copytree(source / "tokenizer", run_dir / ".tokenizer.copy")
         (run_dir / ".tokenizer.copy").rename(target)
     # its Stage I curves belong to this run too
-    from arpctl.runs import read_jsonl
-    from arpctl.training import append_metrics
+    from arpctl.train.run_folder import read_jsonl
+    from arpctl.train.loop import append_metrics
     if not (run_dir / "metrics.jsonl").exists():
         for record in read_jsonl(source / "metrics.jsonl"):
             if record.get("stage") == "tokenizer":
@@ -132,7 +132,7 @@ def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
 
 
 def make_evaluator(run_dir: Path, cfg: RunConfig, meta, progress: bool):
-    from arpctl.rollout import PeriodicEvaluator
+    from arpctl.evaluate.rollout import PeriodicEvaluator
 
     if cfg.train.eval_every <= 0:
         return None
@@ -159,8 +159,8 @@ def metaworld_env_factory(meta):
 
 def train_from_args(args: argparse.Namespace) -> int:
     from arpctl.data.meta import DatasetMeta
-    from arpctl.runs import describe_run
-    from arpctl.training import load_tokenizer, split_episodes, train_policy, train_tokenizer
+    from arpctl.train.run_folder import describe_run
+    from arpctl.train.loop import load_tokenizer, split_episodes, train_policy, train_tokenizer
 
     run_dir = Path(args.out)
     base = read_run_config(run_dir)[0] if args.resume and (run_dir / CONFIG).is_file() else None
@@ -185,7 +185,7 @@ def train_from_args(args: argparse.Namespace) -> int:
         skill = load_tokenizer(run_dir, cfg, meta)
         evaluator = make_evaluator(run_dir, cfg, meta, progress)
         if evaluator is not None:
-            from arpctl.checkpoint import stage_state
+            from arpctl.train.checkpoint import stage_state
             evaluator.forget_from((stage_state(run_dir / "policy") or {}).get("epoch", 0) + 1)
         try:
             train_policy(run_dir, cfg, ds, meta, split, skill, evaluator, progress)
@@ -193,7 +193,7 @@ def train_from_args(args: argparse.Namespace) -> int:
             if evaluator is not None:
                 evaluator.close()
     if not args.no_plot:
-        from arpctl.plots import plot_training_curves
+        from arpctl.train.curves import plot_training_curves
         plot_training_curves({run_dir.name: run_dir}, run_dir / "curves.png")
     summary = describe_run(run_dir)
     if args.json:

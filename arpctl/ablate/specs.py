@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from arpctl.errors import UsageError
+from arpctl.util.errors import UsageError
 
-SPEC_DIR = Path(__file__).resolve().parent.parent / "ablations"
+SPEC_DIR = Path(__file__).resolve().parents[2] / "ablations"
 
 _TOP_KEYS = {"title", "caption", "marker_columns", "metric", "variants"}
 _METRIC_KEYS = {"key", "label", "unit", "higher_is_better"}

@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-from arpctl.errors import ArpctlError
+from arpctl.util.errors import ArpctlError
 
 
 def check_output_free(out: Path, force: bool) -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from arpctl.fsutil import atomic_write_json
+from arpctl.util.fsutil import atomic_write_json
 
 log = logging.getLogger("arpctl")
 
@@ -27,8 +27,8 @@ def cell_embeddings(run_dir: Path, samples: int = SAMPLES) -> tuple[np.ndarray, 
     """(visual (n, E), flattened pre-quantized action latents (n, N*D)) of a trained run."""
     from arpctl.data.reader import ChunkDataset
     from arpctl.models.policy import to_tensors
-    from arpctl.runs import read_run_config
-    from arpctl.training import load_policy, load_tokenizer
+    from arpctl.train.run_folder import read_run_config
+    from arpctl.train.loop import load_policy, load_tokenizer
 
     cfg, meta, _ = read_run_config(run_dir)
     ds = ChunkDataset(cfg.dataset, horizon=cfg.tokenizer.horizon, history=cfg.train.history)
@@ -63,8 +63,8 @@ def shared_space(visual: np.ndarray, latent: np.ndarray, dim: int = SHARED_DIM) 
 
 
 def plot_core_tsne(root: Path, cells) -> dict[str, float] | None:
-    from arpctl.ablation import cell_finished
-    from arpctl.plots import plot_alignment_tsne
+    from arpctl.ablate.cells import cell_finished
+    from arpctl.train.curves import plot_alignment_tsne
 
     chosen = {}
     for label, variant in (("without alignment", "irh"), ("with alignment", "arp")):

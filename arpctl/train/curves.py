@@ -18,8 +18,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from arpctl.errors import ArpctlError, UsageError
-from arpctl.fsutil import atomic_write_bytes
+from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.fsutil import atomic_write_bytes
 
 log = logging.getLogger("arpctl")
 

@@ -7,15 +7,15 @@ import logging
 import sys
 from pathlib import Path
 
-from arpctl.errors import ArpctlError, UsageError
-from arpctl.output import print_json, print_jsonl
-from arpctl.runs import read_run_config, stage_done
+from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.output import print_json, print_jsonl
+from arpctl.train.run_folder import read_run_config, stage_done
 
 log = logging.getLogger("arpctl")
 
 
 def load_finished_policy(run_dir: Path):
-    from arpctl.training import load_policy
+    from arpctl.train.loop import load_policy
 
     cfg, meta, _ = read_run_config(run_dir)
     if not stage_done(run_dir, "policy"):
@@ -24,8 +24,8 @@ def load_finished_policy(run_dir: Path):
 
 
 def evaluate_in_metaworld(args, run_dir: Path, cfg, meta, policy) -> int:
-    from arpctl.rollout import evaluate_policy, summarize
-    from arpctl.train_run import metaworld_env_factory
+    from arpctl.evaluate.rollout import evaluate_policy, summarize
+    from arpctl.train.driver import metaworld_env_factory
 
     task = args.task or (meta.tasks[0] if len(meta.tasks) == 1 else None)
     if task is None:
@@ -54,7 +54,7 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
     import numpy as np
 
     from arpctl.data.reader import ChunkDataset
-    from arpctl.training import evaluate_in_batches, split_episodes
+    from arpctl.train.loop import evaluate_in_batches, split_episodes
 
     ds = ChunkDataset(args.dataset, horizon=cfg.tokenizer.horizon, history=cfg.train.history)
     if ds.action_dim != meta.action_dim or list(ds.cameras) != list(meta.cameras):

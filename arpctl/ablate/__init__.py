@@ -1,0 +1,1 @@
+"""Ablations: specs, plans and cells (each a run folder), tables and figures, the driver of `arpctl ablate`."""
