@@ -156,6 +156,30 @@ class RunConfig:
                              f"{self.tokenizer.horizon}")
 
 
+# `arpctl train` flag (argparse dest) -> (config section, key); the command gives them None defaults,
+# which mean "not given" (so --resume can tell what changed)
+FLAGS = {
+    "quantizer": ("tokenizer", "quantizer"), "fsq_levels": ("tokenizer", "fsq_levels"),
+    "vq_codebook_size": ("tokenizer", "vq_codebook_size"), "vq_commitment": ("tokenizer", "vq_commitment"),
+    "lfq_bits": ("tokenizer", "lfq_bits"), "lfq_entropy_weight": ("tokenizer", "lfq_entropy_weight"),
+    "decoder": ("tokenizer", "decoder"), "horizon": ("tokenizer", "horizon"),
+    "downsample": ("tokenizer", "downsample"),
+    "align_weight": ("align", "weight"), "align_temperature": ("align", "temperature"),
+    "head": ("head", "name"), "irh_steps": ("head", "irh_steps"), "rho_fix": ("head", "rho_fix"),
+    "ddpm_steps": ("head", "ddpm_infer_steps"), "flow_steps": ("head", "flow_steps"),
+    "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"),
+    "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
+    "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
+    "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),
+    "lr": ("train", "lr"), "policy_lr": ("train", "policy_lr"), "val_episodes": ("train", "val_episodes"),
+    "steps_per_epoch": ("train", "steps_per_epoch"), "threads": ("train", "threads"),
+    "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
+    "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),
+}
+# options that may change when a run is resumed: they do not change what is learned
+RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads"}
+
+
 def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 

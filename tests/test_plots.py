@@ -4,8 +4,9 @@ import logging
 import numpy as np
 import pytest
 
+from arpctl.ablate.figures import pairing_ratio, plot_alignment_tsne
+from arpctl.train.curves import SUCCESS_PANEL, plot_training_curves, run_curves
 from arpctl.util.errors import ArpctlError, UsageError
-from arpctl.train.curves import SUCCESS_PANEL, pairing_ratio, plot_alignment_tsne, plot_training_curves, run_curves
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -132,7 +133,7 @@ def test_importing_stays_light():
     import subprocess
     import sys
 
-    code = ("import sys, arpctl.train.curves, arpctl.ablate.tables, arpctl.ablate.specs; "
+    code = ("import sys, arpctl.train.curves, arpctl.ablate.figures, arpctl.ablate.tables, arpctl.ablate.specs; "
             "print(sorted(m for m in ('matplotlib', 'sklearn', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

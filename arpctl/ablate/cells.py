@@ -139,8 +139,7 @@ def cell_finished(cell: Cell) -> bool:
 
 def cell_result(cell: Cell) -> float | None:
     """The cell's number for the table: top-5 success score, or the offline refined-action L1."""
-    from arpctl.evaluate.rollout import EVAL_FILE, top5_score
-    from arpctl.train.run_folder import read_jsonl
+    from arpctl.train.run_folder import EVAL_FILE, read_jsonl, top5_score
 
     if not cell_finished(cell):
         return None

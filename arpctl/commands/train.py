@@ -14,29 +14,6 @@ import argparse
 
 HELP = "train the skill tokenizer (Stage I) and/or the policy (Stage II)"
 
-# flag -> (config section, key); None defaults mean "not given" (so --resume can tell what changed)
-FLAGS = {
-    "quantizer": ("tokenizer", "quantizer"), "fsq_levels": ("tokenizer", "fsq_levels"),
-    "vq_codebook_size": ("tokenizer", "vq_codebook_size"), "vq_commitment": ("tokenizer", "vq_commitment"),
-    "lfq_bits": ("tokenizer", "lfq_bits"), "lfq_entropy_weight": ("tokenizer", "lfq_entropy_weight"),
-    "decoder": ("tokenizer", "decoder"), "horizon": ("tokenizer", "horizon"),
-    "downsample": ("tokenizer", "downsample"),
-    "align_weight": ("align", "weight"), "align_temperature": ("align", "temperature"),
-    "head": ("head", "name"), "irh_steps": ("head", "irh_steps"), "rho_fix": ("head", "rho_fix"),
-    "ddpm_steps": ("head", "ddpm_infer_steps"), "flow_steps": ("head", "flow_steps"),
-    "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"),
-    "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
-    "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
-    "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),
-    "lr": ("train", "lr"), "policy_lr": ("train", "policy_lr"), "val_episodes": ("train", "val_episodes"),
-    "steps_per_epoch": ("train", "steps_per_epoch"), "threads": ("train", "threads"),
-    "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
-    "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),
-}
-# options that may change when a run is resumed: they do not change what is learned
-RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads"}
-
-
 def _levels(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(v) for v in text.split(","))
@@ -103,6 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from arpctl.evaluate.rollout import make_evaluator
     from arpctl.train.driver import train_from_args
 
-    return train_from_args(args)
+    return train_from_args(args, make_evaluator)

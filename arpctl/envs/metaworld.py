@@ -206,3 +206,10 @@ class MetaWorldEnv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def metaworld_env_factory(meta):
+    """`task -> MetaWorldEnv` rendering what a dataset recorded (DatasetMeta): its camera, its image size."""
+    def make(task: str):
+        return MetaWorldEnv(task, camera=meta.cameras[0], image_size=meta.image_shape[0])
+    return make

@@ -9,14 +9,12 @@ from pathlib import Path
 
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.output import print_json, print_jsonl
-from arpctl.train.run_folder import read_run_config, stage_done
+from arpctl.train.run_folder import load_policy, read_run_config, stage_done
 
 log = logging.getLogger("arpctl")
 
 
 def load_finished_policy(run_dir: Path):
-    from arpctl.train.loop import load_policy
-
     cfg, meta, _ = read_run_config(run_dir)
     if not stage_done(run_dir, "policy"):
         raise ArpctlError(f"{run_dir}: the policy stage is not finished (train it, or --resume the run)")
@@ -24,8 +22,8 @@ def load_finished_policy(run_dir: Path):
 
 
 def evaluate_in_metaworld(args, run_dir: Path, cfg, meta, policy) -> int:
+    from arpctl.envs.metaworld import metaworld_env_factory
     from arpctl.evaluate.rollout import evaluate_policy, summarize
-    from arpctl.train.driver import metaworld_env_factory
 
     task = args.task or (meta.tasks[0] if len(meta.tasks) == 1 else None)
     if task is None:

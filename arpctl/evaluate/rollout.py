@@ -15,11 +15,11 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from arpctl.train.run_folder import EVAL_FILE, top5_score
 from arpctl.util.errors import UsageError
 from arpctl.util.fsutil import atomic_write_bytes
 from arpctl.util.progress import Progress
 
-EVAL_FILE = "eval.jsonl"
 # evaluation seeds start far from the seeds demos are collected on, so no episode is a training one
 EVAL_SEED_OFFSET = 100_000
 
@@ -108,12 +108,6 @@ def evaluate_policy(policy, env, task: str, episodes: int, seed: int, execute_st
             yield {"episode": i, "task": task, **record}
 
 
-def top5_score(success_rates: list[float]) -> float:
-    """The paper's Meta-World score: the mean of the best five success rates seen over training."""
-    best = sorted(success_rates, reverse=True)[:5]
-    return float(np.mean(best)) if best else 0.0
-
-
 class PeriodicEvaluator:
     """Meta-World evaluation every N policy epochs (and after the last), logged to RUN/eval.jsonl."""
 
@@ -154,3 +148,19 @@ class PeriodicEvaluator:
         if self.env is not None:
             self.env.close()
             self.env = None
+
+
+def make_evaluator(run_dir: Path, cfg, meta, progress: bool) -> PeriodicEvaluator | None:
+    """The evaluator `arpctl train` runs during Stage II (`--eval-every`), or None when that is off."""
+    from arpctl.envs.metaworld import check_task, metaworld_env_factory
+
+    if cfg.train.eval_every <= 0:
+        return None
+    task = cfg.train.eval_task or (meta.tasks[0] if len(meta.tasks) == 1 else "")
+    if not task:
+        raise UsageError("--eval-every: the dataset has several tasks; name one with --eval-task")
+    if task not in meta.tasks:
+        raise UsageError(f"--eval-task {task!r}: the dataset's tasks are {', '.join(meta.tasks)}")
+    check_task(task)
+    return PeriodicEvaluator(run_dir, task, cfg.train.eval_every, cfg.train.eval_episodes, cfg.train.seed,
+                             cfg.train.execute_steps, metaworld_env_factory(meta), progress)

@@ -1,4 +1,10 @@
-"""`arpctl train`: options -> a resolved config -> a run folder -> Stage I and/or Stage II."""
+"""`arpctl train`: options -> a resolved config -> a run folder -> Stage I and/or Stage II.
+
+Evaluation during training (`--eval-every`) belongs to a later layer, so the caller passes
+`make_evaluator(run_dir, cfg, meta, progress)`: it returns None (off) or an evaluator with
+`due(epoch, total_epochs)`, `evaluate(policy, epoch) -> metrics`, `forget_from(epoch)` and
+`close()`; arpctl.evaluate.rollout.make_evaluator builds the Meta-World one.
+"""
 
 from __future__ import annotations
 
@@ -6,24 +12,26 @@ import argparse
 import logging
 import shutil
 from pathlib import Path
+from typing import Any, Callable
 
 import torch
 
 from arpctl import __version__
-from arpctl.config import RunConfig, apply_override, to_dict
+from arpctl.config import FLAGS, RESUMABLE, RunConfig, apply_override, to_dict
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json
 from arpctl.util.output import print_json
-from arpctl.train.run_folder import CONFIG, format_run, read_run_config, stage_done
+from arpctl.train.run_folder import CONFIG, describe_run, format_run, load_tokenizer, read_run_config, stage_done
 
 log = logging.getLogger("arpctl")
 
 STAGE_ONE_SECTIONS = ("tokenizer", "vision", "align")
 
+# (run folder, config, dataset meta, progress) -> an evaluator for train_policy, or None
+EvaluatorFactory = Callable[[Path, RunConfig, Any, bool], Any]
+
 
 def build_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
-    from arpctl.commands.train import FLAGS
-
     cfg = base or RunConfig()
     for flag, (section, key) in FLAGS.items():
         value = getattr(args, flag, None)
@@ -82,8 +90,6 @@ def _prepare_run_dir(run_dir: Path, args, cfg: RunConfig, meta) -> RunConfig:
         if saved_meta.action_dim != meta.action_dim:
             raise ArpctlError(f"{cfg.dataset}: action dimension {meta.action_dim} does not match the run's "
                               f"{saved_meta.action_dim} ({run_dir})")
-        from arpctl.commands.train import RESUMABLE
-
         # on top of a finished tokenizer only Stage I must agree; a resumed run must agree in full
         sections = STAGE_ONE_SECTIONS if on_top and not args.resume else tuple(doc["config"])
         diffs = _config_differences({k: v for k, v in doc["config"].items() if k in sections},
@@ -131,36 +137,9 @@ def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
                 append_metrics(run_dir, record)
 
 
-def make_evaluator(run_dir: Path, cfg: RunConfig, meta, progress: bool):
-    from arpctl.evaluate.rollout import PeriodicEvaluator
-
-    if cfg.train.eval_every <= 0:
-        return None
-    task = cfg.train.eval_task or (meta.tasks[0] if len(meta.tasks) == 1 else "")
-    if not task:
-        raise UsageError("--eval-every: the dataset has several tasks; name one with --eval-task")
-    if task not in meta.tasks:
-        raise UsageError(f"--eval-task {task!r}: the dataset's tasks are {', '.join(meta.tasks)}")
-    from arpctl.envs.metaworld import check_task
-
-    check_task(task)
-    return PeriodicEvaluator(run_dir, task, cfg.train.eval_every, cfg.train.eval_episodes, cfg.train.seed,
-                             cfg.train.execute_steps, metaworld_env_factory(meta), progress)
-
-
-def metaworld_env_factory(meta):
-    """Environments that render what the dataset recorded: its camera, its image size."""
-    def make(task: str):
-        from arpctl.envs.metaworld import MetaWorldEnv
-
-        return MetaWorldEnv(task, camera=meta.cameras[0], image_size=meta.image_shape[0])
-    return make
-
-
-def train_from_args(args: argparse.Namespace) -> int:
+def train_from_args(args: argparse.Namespace, make_evaluator: EvaluatorFactory) -> int:
     from arpctl.data.meta import DatasetMeta
-    from arpctl.train.run_folder import describe_run
-    from arpctl.train.loop import load_tokenizer, split_episodes, train_policy, train_tokenizer
+    from arpctl.train.loop import split_episodes, train_policy, train_tokenizer
 
     run_dir = Path(args.out)
     base = read_run_config(run_dir)[0] if args.resume and (run_dir / CONFIG).is_file() else None

@@ -187,12 +187,6 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
     return model
 
 
-def load_tokenizer(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> SkillModel:
-    model = SkillModel(cfg, meta)
-    load_stage(run_dir / "tokenizer", model, None)
-    return model.eval()
-
-
 def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split, skill: SkillModel,
                  evaluator=None, progress: bool = True) -> ARPPolicy:
     # a seed of its own, so Stage II is the same whether Stage I ran in this process or not
@@ -219,10 +213,3 @@ def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Sp
 
     trainer.run(step_loss, validate, after_epoch)
     return policy
-
-
-def load_policy(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> ARPPolicy:
-    skill = SkillModel(cfg, meta)
-    policy = ARPPolicy(cfg, meta, skill)
-    load_stage(run_dir / "policy", policy, None)
-    return policy.eval()

@@ -1,18 +1,22 @@
-"""Run folders: their config, their stages' progress, their last metrics."""
+"""Run folders: their config, their stages' progress, their last metrics, and loading their models."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from arpctl.train.checkpoint import stage_state
+import numpy as np
+
 from arpctl.config import RunConfig, from_dict
+from arpctl.data.meta import DatasetMeta
+from arpctl.models.policy import ARPPolicy, SkillModel
+from arpctl.train.checkpoint import load_stage, stage_state
 from arpctl.util.errors import ArpctlError
 from arpctl.util.fsutil import read_json
-from arpctl.data.meta import DatasetMeta
 
 CONFIG = "config.json"
 STAGES = ("tokenizer", "policy")
+EVAL_FILE = "eval.jsonl"  # one summary per evaluation during training
 
 
 def read_run_config(run_dir: Path) -> tuple[RunConfig, DatasetMeta, dict]:
@@ -46,9 +50,26 @@ def read_jsonl(path: Path) -> list[dict]:
     return records
 
 
-def describe_run(run_dir: Path) -> dict:
-    from arpctl.evaluate.rollout import EVAL_FILE, top5_score
+def top5_score(success_rates: list[float]) -> float:
+    """The paper's Meta-World score: the mean of the best five success rates seen over training."""
+    best = sorted(success_rates, reverse=True)[:5]
+    return float(np.mean(best)) if best else 0.0
 
+
+def load_tokenizer(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> SkillModel:
+    model = SkillModel(cfg, meta)
+    load_stage(run_dir / "tokenizer", model, None)
+    return model.eval()
+
+
+def load_policy(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> ARPPolicy:
+    skill = SkillModel(cfg, meta)
+    policy = ARPPolicy(cfg, meta, skill)
+    load_stage(run_dir / "policy", policy, None)
+    return policy.eval()
+
+
+def describe_run(run_dir: Path) -> dict:
     run_dir = Path(run_dir)
     cfg, meta, doc = read_run_config(run_dir)
     stages = {}
