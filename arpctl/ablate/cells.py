@@ -139,12 +139,13 @@ def cell_finished(cell: Cell) -> bool:
 
 def cell_result(cell: Cell) -> float | None:
     """The cell's number for the table: top-5 success score, or the offline refined-action L1."""
-    from arpctl.train.run_folder import EVAL_FILE, read_jsonl, top5_score
+    from arpctl.train.run_folder import EVAL_FILE, top5_score
+    from arpctl.util.jsonl import read_jsonl
 
     if not cell_finished(cell):
         return None
     if cell.column.simulator_task:
-        rates = [r["success_rate"] for r in read_jsonl(cell.folder / EVAL_FILE)]
+        rates = [r["success_rate"] for r in read_jsonl(cell.folder / EVAL_FILE, bad_lines="skip")]
         return top5_score(rates) if rates else None
     return float(read_json(cell.folder / OFFLINE)["refined_l1"])
 
@@ -238,11 +239,11 @@ def _wait_any(running: dict[str, tuple[Cell, subprocess.Popen]], tick) -> str:
 
 def _running_status(running: dict[str, tuple[Cell, subprocess.Popen]]) -> str:
     """`variant/seed-s:stage epoch` of each running cell, from the last line of its metrics."""
-    from arpctl.train.run_folder import read_jsonl
+    from arpctl.util.jsonl import read_jsonl
 
     parts = []
     for cell, _ in running.values():
-        records = read_jsonl(cell.folder / "metrics.jsonl")
+        records = read_jsonl(cell.folder / "metrics.jsonl", bad_lines="skip")
         where = f"{records[-1]['stage']} {records[-1]['epoch']}" if records else "starting"
         parts.append(f"{cell.variant}/seed-{cell.seed}:{where}")
     return ", ".join(parts)

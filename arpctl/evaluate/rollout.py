@@ -18,6 +18,7 @@ import torch
 from arpctl.train.run_folder import EVAL_FILE, top5_score
 from arpctl.util.errors import UsageError
 from arpctl.util.fsutil import atomic_write_bytes
+from arpctl.util.jsonl import read_jsonl
 from arpctl.util.progress import Progress
 
 # evaluation seeds start far from the seeds demos are collected on, so no episode is a training one
@@ -122,9 +123,7 @@ class PeriodicEvaluator:
         return self.every > 0 and (epoch % self.every == 0 or epoch == total_epochs)
 
     def history(self, before_epoch: int | None = None) -> list[dict]:
-        if not self.path.exists():
-            return []
-        records = [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+        records = read_jsonl(self.path)
         return [r for r in records if before_epoch is None or r["epoch"] < before_epoch]
 
     def forget_from(self, epoch: int) -> None:

@@ -6,7 +6,6 @@ figures are drawn and saved.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections import defaultdict
@@ -14,6 +13,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from arpctl.util.errors import ArpctlError
+from arpctl.util.jsonl import read_jsonl
 from arpctl.util.plotting import grid, save_png
 
 log = logging.getLogger("arpctl")
@@ -26,25 +26,6 @@ SUCCESS_PANEL = "eval: success_rate"
 Curves = dict[tuple[str, str], dict[int, list[float]]]
 
 
-def read_jsonl(path: Path) -> list[dict]:
-    """The JSON objects of a .jsonl file; malformed lines are skipped with a warning."""
-    records = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as err:
-            log.warning("%s:%d: skipped, not valid JSON (%s)", path, lineno, err.msg)
-            continue
-        epoch = obj.get("epoch") if isinstance(obj, dict) else None
-        if isinstance(epoch, bool) or not isinstance(epoch, (int, float)) or not math.isfinite(epoch):
-            log.warning("%s:%d: skipped, expected a JSON object with a numeric \"epoch\"", path, lineno)
-            continue
-        records.append(obj)
-    return records
-
-
 def run_curves(run_dir: str | Path, keys: Sequence[str] | None = None) -> Curves:
     """Every numeric metric of a run's metrics.jsonl per stage, and eval.jsonl's success rate.
 
@@ -53,13 +34,14 @@ def run_curves(run_dir: str | Path, keys: Sequence[str] | None = None) -> Curves
     run_dir = Path(run_dir)
     curves: Curves = defaultdict(lambda: defaultdict(list))
     metrics, evals = run_dir / "metrics.jsonl", run_dir / "eval.jsonl"
-    for rec in read_jsonl(metrics) if metrics.is_file() else []:
+    for rec in read_jsonl(metrics, bad_lines="warn", require_number="epoch"):
         stage = str(rec.get("stage", "train"))
         for key, value in rec.items():
             if key in _NOT_CURVES or (keys is not None and key not in keys) or not _is_number(value):
                 continue
             curves[stage, key][int(rec["epoch"])].append(float(value))
-    for rec in read_jsonl(evals) if evals.is_file() and (keys is None or "success_rate" in keys) else []:
+    wanted = keys is None or "success_rate" in keys
+    for rec in read_jsonl(evals, bad_lines="warn", require_number="epoch") if wanted else []:
         if _is_number(rec.get("success_rate")):
             curves["eval", "success_rate"][int(rec["epoch"])].append(float(rec["success_rate"]))
     return curves

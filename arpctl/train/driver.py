@@ -129,10 +129,10 @@ def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
         shutil.copytree(source / "tokenizer", run_dir / ".tokenizer.copy")
         (run_dir / ".tokenizer.copy").rename(target)
     # its Stage I curves belong to this run too
-    from arpctl.train.run_folder import read_jsonl
     from arpctl.train.loop import append_metrics
+    from arpctl.util.jsonl import read_jsonl
     if not (run_dir / "metrics.jsonl").exists():
-        for record in read_jsonl(source / "metrics.jsonl"):
+        for record in read_jsonl(source / "metrics.jsonl", bad_lines="skip"):
             if record.get("stage") == "tokenizer":
                 append_metrics(run_dir, record)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +12,7 @@ from arpctl.models.policy import ARPPolicy, SkillModel
 from arpctl.train.checkpoint import load_stage, stage_state
 from arpctl.util.errors import ArpctlError
 from arpctl.util.fsutil import read_json
+from arpctl.util.jsonl import read_jsonl
 
 CONFIG = "config.json"
 STAGES = ("tokenizer", "policy")
@@ -36,18 +36,6 @@ def read_run_config(run_dir: Path) -> tuple[RunConfig, DatasetMeta, dict]:
 def stage_done(run_dir: Path, stage: str) -> bool:
     state = stage_state(Path(run_dir) / stage)
     return bool(state and state.get("done"))
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue  # a line cut by a crash mid-write
-    return records
 
 
 def top5_score(success_rates: list[float]) -> float:
@@ -78,7 +66,7 @@ def describe_run(run_dir: Path) -> dict:
         stages[stage] = ({"status": "not started"} if state is None else
                          {"status": "done" if state.get("done") else "interrupted",
                           "epoch": state["epoch"], "step": state["step"], "last_metrics": state.get("metrics", {})})
-    evals = read_jsonl(run_dir / EVAL_FILE)
+    evals = read_jsonl(run_dir / EVAL_FILE, bad_lines="skip")  # a line cut by a crash mid-write
     return {"run": str(run_dir), "dataset": doc.get("dataset"), "arpctl_version": doc.get("arpctl_version"),
             "config": doc["config"], "dataset_meta": {k: v for k, v in doc["dataset_meta"].items()
                                                       if k in ("action_dim", "state_dim", "cameras", "image_shape",
