@@ -1,34 +1,58 @@
-"""A dependency-free progress bar on stderr with rate and ETA."""
+"""Progress bars on stderr: tqdm's, behind the small interface arpctl's loops use.
+
+On a terminal the bar redraws at most 10 times a second. On a non-terminal stderr (CI logs,
+`2> log`, an ablation cell's log) it prints a whole line every `log_every` seconds instead of
+carriage-return redraws, so logs stay readable.
+"""
 
 from __future__ import annotations
 
 import sys
-import time
+
+from tqdm import tqdm
 
 
-def _fmt_seconds(s: float) -> str:
-    s = int(max(s, 0))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
+class _Lines:
+    """A file for tqdm that turns each carriage-return redraw into a line of its own."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        line = text.replace("\r", "").rstrip()
+        if line:
+            self.stream.write(line + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
 
 
 class Progress:
     """`with Progress(total, "train") as bar: bar.update(1, loss=0.1)`.
 
-    Redraws at most 10 times a second; on a non-terminal stderr it prints a line every
-    `log_every` seconds instead, so logs of CI runs stay readable.
+    `set(**postfix)` changes the fields shown after the bar; `refresh(**postfix)` redraws (elapsed
+    time, postfix) without counting progress, for long waits; `n` may be assigned to count work
+    done before (a resumed run). Redraws are rate-limited: 0.1 s on a terminal, else `log_every`.
     """
 
     def __init__(self, total: int | None, desc: str = "", unit: str = "it",
                  stream=None, log_every: float = 10.0, enabled: bool = True):
-        self.total, self.desc, self.unit = total, desc, unit
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.log_every = log_every
-        self.n = 0
+        stream = stream or sys.stderr
+        tty = hasattr(stream, "isatty") and stream.isatty()
         self.postfix: dict[str, object] = {}
-        self.start = time.monotonic()
-        self._last_draw = 0.0
+        # miniters=0: every update (even of 0) redraws once the interval has passed
+        self._bar = tqdm(total=total or None, desc=desc or None, unit=unit, file=stream if tty else _Lines(stream),
+                         disable=not enabled, mininterval=0.1 if tty else log_every, miniters=0,
+                         dynamic_ncols=tty, ascii=None if tty else True)
+
+    @property
+    def n(self) -> int:
+        return self._bar.n
+
+    @n.setter
+    def n(self, value: int) -> None:
+        # counted as done before this bar started: not part of its rate
+        self._bar.n = self._bar.last_print_n = self._bar.initial = value
 
     def __enter__(self) -> "Progress":
         return self
@@ -38,52 +62,17 @@ class Progress:
 
     def set(self, **postfix) -> None:
         self.postfix.update(postfix)
+        self._bar.set_postfix_str(" ".join(f"{key}={value:.4g}" if isinstance(value, float) else f"{key}={value}"
+                                           for key, value in self.postfix.items()), refresh=False)
 
     def update(self, n: int = 1, **postfix) -> None:
-        self.n += n
-        self.postfix.update(postfix)
-        now = time.monotonic()
-        interval = 0.1 if self.tty else self.log_every
-        if now - self._last_draw >= interval or (self.total and self.n >= self.total):
-            self._draw(now)
+        if postfix:
+            self.set(**postfix)
+        self._bar.update(n)
 
     def refresh(self, **postfix) -> None:
-        """Redraw (elapsed time, ETA, postfix) without counting progress: for long waits."""
+        """Redraw (elapsed time, postfix) without counting progress: for long waits."""
         self.update(0, **postfix)
 
-    def line(self, now: float | None = None) -> str:
-        now = time.monotonic() if now is None else now
-        elapsed = now - self.start
-        rate = self.n / elapsed if elapsed > 0 else 0.0
-        parts = [self.desc] if self.desc else []
-        if self.total:
-            frac = min(self.n / self.total, 1.0)
-            filled = int(frac * 20)
-            eta = (self.total - self.n) / rate if rate > 0 else 0.0
-            parts.append(f"{frac:4.0%} |{'#' * filled}{'.' * (20 - filled)}| {self.n}/{self.total}")
-            parts.append(f"[{_fmt_seconds(elapsed)}<{_fmt_seconds(eta)}, {rate:.2f} {self.unit}/s]")
-        else:
-            parts.append(f"{self.n} {self.unit} [{_fmt_seconds(elapsed)}, {rate:.2f} {self.unit}/s]")
-        for key, value in self.postfix.items():
-            parts.append(f"{key}={value:.4g}" if isinstance(value, float) else f"{key}={value}")
-        return " ".join(parts)
-
-    def _draw(self, now: float) -> None:
-        if not self.enabled:
-            return
-        self._last_draw = now
-        text = self.line(now)
-        if self.tty:
-            self.stream.write("\r\x1b[2K" + text)
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
-
     def close(self) -> None:
-        if not self.enabled:
-            return
-        if self.tty:
-            self.stream.write("\r\x1b[2K" + self.line() + "\n")
-        elif self.n and time.monotonic() - self._last_draw > 0.5:
-            self.stream.write(self.line() + "\n")
-        self.stream.flush()
+        self._bar.close()
