@@ -124,7 +124,9 @@ class TrainConfig:
     grad_clip: float = 1.0
     val_episodes: int = 1             # episodes held out for validation metrics
     freeze_vision: bool = False       # Stage II: freeze the aligned vision encoder
-    bf16: bool = True                 # autocast matmuls to bfloat16 (AMX on this CPU)
+    # auto: bfloat16 autocast where the hardware computes it natively, else float32 (CPU) or
+    # float16 + grad scaler (CUDA); see arpctl/train/devices.py. Configs before it held `bf16: bool`.
+    precision: str = "auto"           # auto | bf16 | fp16 | fp32
     threads: int = 0                  # 0 = torch default
     steps_per_epoch: int = 0          # 0 = one pass over the training samples
     eval_every: int = 0               # epochs between Meta-World evaluations (0 = off)
@@ -133,6 +135,36 @@ class TrainConfig:
     # actions executed per chunk before re-planning (QueST: 8; measured on drawer-open-v3, same 20
     # seeds, same run: 4 succeeded 75%, 8 succeeded 50%: closing the loop sooner corrects drift)
     execute_steps: int = 4
+
+    def validate(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise UsageError(f"--precision: expected {', '.join(PRECISIONS)}, got {self.precision!r}")
+
+    @staticmethod
+    def upgrade(data: dict) -> dict:
+        """Read a config written before `precision` existed (`bf16: true|false`).
+
+        `true` was the default every run wrote, meant as "the fast path", so it reads as auto
+        (bf16 exactly where the hardware has it); `false` came from --no-bf16 and reads as fp32.
+        """
+        if "bf16" not in data:
+            return data
+        data = dict(data)
+        old = data.pop("bf16")
+        data.setdefault("precision", "auto" if old is True else legacy_bf16(old))
+        return data
+
+
+PRECISIONS = ("auto", "bf16", "fp16", "fp32")
+
+
+def legacy_bf16(value) -> str:
+    """`--set train.bf16=V`, the key before train.precision: true -> bf16, false -> fp32, auto -> auto."""
+    if isinstance(value, bool):
+        return "bf16" if value else "fp32"
+    if value == "auto":
+        return "auto"
+    raise UsageError(f"train.bf16: expected true, false or auto, got {value!r}")
 
 
 @dataclass
@@ -149,6 +181,7 @@ class RunConfig:
     def validate(self) -> None:
         self.tokenizer.validate()
         self.head.validate()
+        self.train.validate()
         if self.stage not in ("tokenizer", "policy", "all"):
             raise UsageError(f"--stage: expected tokenizer, policy or all, got {self.stage!r}")
         if self.train.execute_steps > self.tokenizer.horizon:
@@ -175,9 +208,11 @@ FLAGS = {
     "steps_per_epoch": ("train", "steps_per_epoch"), "threads": ("train", "threads"),
     "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
     "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),
+    "precision": ("train", "precision"),
 }
 # options that may change when a run is resumed: they do not change what is learned
-RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads"}
+# (the precision changes how fast, and the last float digits)
+RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads", "train.precision"}
 
 
 def to_dict(cfg: Any) -> dict:
@@ -187,6 +222,8 @@ def to_dict(cfg: Any) -> dict:
 def from_dict(cls, data: dict):
     """Rebuild a (nested) config dataclass; unknown keys are an error, tuples come back as tuples."""
     kwargs = {}
+    if hasattr(cls, "upgrade"):
+        data = cls.upgrade(data)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key, value in data.items():
         if key not in fields:
@@ -205,6 +242,12 @@ def apply_override(cfg: Any, assignment: str) -> None:
     if "=" not in assignment:
         raise UsageError(f"--set {assignment!r}: expected section.key=value")
     path, raw = assignment.split("=", 1)
+    if path == "train.bf16":  # the key before train.precision
+        try:
+            raw = legacy_bf16(json.loads(raw) if raw != "auto" else raw)
+        except (json.JSONDecodeError, UsageError):
+            raise UsageError(f"--set {assignment!r}: expected true, false or auto") from None
+        path = "train.precision"
     target = cfg
     parts = path.split(".")
     for part in parts[:-1]:

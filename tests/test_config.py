@@ -9,17 +9,17 @@ def test_override_parses_types():
     apply_override(cfg, "tokenizer.width=256")
     apply_override(cfg, "tokenizer.fsq_levels=[7,5,5,5,5]")
     apply_override(cfg, "align.temperature=0.07")
-    apply_override(cfg, "train.bf16=false")
+    apply_override(cfg, "train.precision=bf16")
     apply_override(cfg, "head.name=flow")
     assert cfg.tokenizer.width == 256 and isinstance(cfg.tokenizer.width, int)
     assert cfg.tokenizer.fsq_levels == (7, 5, 5, 5, 5)
     assert cfg.align.temperature == pytest.approx(0.07)
-    assert cfg.train.bf16 is False
+    assert cfg.train.precision == "bf16"
     assert cfg.head.name == "flow"
 
 
 @pytest.mark.parametrize("assignment", ["tokenizer.nope=1", "nosection.width=1", "tokenizer.width=abc",
-                                        "train.bf16=3", "width"])
+                                        "train.bf16=3", "train.bf16=maybe", "width"])
 def test_bad_override_names_the_key(assignment):
     with pytest.raises(UsageError, match="--set"):
         apply_override(RunConfig(), assignment)
@@ -42,4 +42,27 @@ def test_validate_rejects_bad_options(assignment, message):
     cfg = RunConfig()
     apply_override(cfg, assignment)
     with pytest.raises(UsageError, match=message):
+        cfg.validate()
+
+
+@pytest.mark.parametrize("old, precision", [("false", "fp32"), ("true", "bf16"), ("auto", "auto")])
+def test_the_old_bf16_key_still_sets_the_precision(old, precision):
+    cfg = RunConfig()
+    apply_override(cfg, f"train.bf16={old}")
+    assert cfg.train.precision == precision
+
+
+@pytest.mark.parametrize("stored, precision", [(True, "auto"), (False, "fp32")])
+def test_configs_written_before_precision_still_load(stored, precision):
+    # runs before train.precision wrote train.bf16; true was everyone's default, so it reads as auto
+    doc = to_dict(RunConfig())
+    del doc["train"]["precision"]
+    doc["train"]["bf16"] = stored
+    assert from_dict(RunConfig, doc).train.precision == precision
+
+
+def test_a_bad_precision_is_a_usage_error():
+    cfg = RunConfig()
+    apply_override(cfg, "train.precision=fp8")
+    with pytest.raises(UsageError, match="--precision"):
         cfg.validate()

@@ -34,7 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="any config key, e.g. --set tokenizer.width=256 --set prior.layers=6")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--no-bf16", action="store_true", help="train in float32 instead of bfloat16 autocast")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp16", "fp32"],
+                   help="autocast dtype; auto: bf16 where the CPU/GPU computes it natively, else fp32 on "
+                        "the CPU and fp16 with a grad scaler on CUDA [auto]")
+    p.add_argument("--no-bf16", action="store_true", help="train in float32 (the same as --precision fp32)")
     p.add_argument("--freeze-vision", action="store_true", help="Stage II: freeze the Stage I vision encoder")
     p.add_argument("--no-plot", action="store_true", help="do not draw RUN/curves.png")
 

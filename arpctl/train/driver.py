@@ -21,6 +21,7 @@ from arpctl.config import FLAGS, RESUMABLE, RunConfig, apply_override, to_dict
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json
 from arpctl.util.output import print_json
+from arpctl.train.devices import resolve_precision
 from arpctl.train.run_folder import CONFIG, describe_run, format_run, load_tokenizer, read_run_config, stage_done
 
 log = logging.getLogger("arpctl")
@@ -38,7 +39,9 @@ def build_config(args: argparse.Namespace, base: RunConfig | None = None) -> Run
         if value is not None:
             setattr(getattr(cfg, section), key, value)
     if getattr(args, "no_bf16", False):
-        cfg.train.bf16 = False
+        if getattr(args, "precision", None) not in (None, "fp32"):
+            raise UsageError(f"--no-bf16 contradicts --precision {args.precision}")
+        cfg.train.precision = "fp32"
     if getattr(args, "freeze_vision", False):
         cfg.train.freeze_vision = True
     for assignment in getattr(args, "set", []) or []:
@@ -146,6 +149,7 @@ def train_from_args(args: argparse.Namespace, make_evaluator: EvaluatorFactory) 
     cfg = build_config(args, base)
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
+    resolve_precision(cfg.train.precision, torch.device("cpu"))  # a bad choice fails before the run folder exists
     ds = _open_dataset(cfg)
     meta = DatasetMeta.from_dataset(ds)
     _check_data(cfg, meta)

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from arpctl.train.checkpoint import load_stage, save_stage, stage_state
+from arpctl.train.devices import resolve_precision
 from arpctl.config import RunConfig
 from arpctl.util.fsutil import atomic_write_bytes
 from arpctl.data.meta import DatasetMeta
@@ -89,7 +90,7 @@ def evaluate_in_batches(fn: Callable[[dict], dict], ds, sample_ids: np.ndarray, 
 
 
 class StageTrainer:
-    """Runs one stage's epochs: batches, cosine LR, clipping, bf16 autocast, metrics, checkpoints."""
+    """Runs one stage's epochs: batches, cosine LR, clipping, mixed precision, metrics, checkpoints."""
 
     def __init__(self, run_dir: Path, stage: str, model: torch.nn.Module, cfg: RunConfig, ds, split: Split,
                  epochs: int, lr: float, progress: bool = True):
@@ -125,7 +126,8 @@ class StageTrainer:
                 return state
             log.info("%s: resuming %s at epoch %d/%d", self.run_dir, self.stage, start_epoch, self.epochs)
             truncate_metrics(self.run_dir, self.stage, start_epoch)
-        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.train.bf16)
+        precision = resolve_precision(self.cfg.train.precision, torch.device("cpu"))
+        log.info("%s: %s in %s (%s)", self.stage, "cpu", precision.name, precision.reason)
         min_lr = self.lr * self.cfg.train.min_lr_ratio
         bar = Progress(self.total_steps, f"{self.stage}", unit="step", enabled=self.progress)
         bar.n = step
@@ -139,7 +141,7 @@ class StageTrainer:
                     for group in self.optimizer.param_groups:
                         group["lr"] = cosine_lr(step, self.total_steps, self.lr, min_lr)
                     batch = to_tensors(self.ds.batch(ids))
-                    with autocast:
+                    with precision.autocast():
                         loss, entry = step_loss(batch, epoch)
                     if not torch.isfinite(loss):
                         raise FloatingPointError(f"{self.stage}: loss became {loss.item()} at step {step}")
