@@ -62,7 +62,8 @@ def test_cli_collect_and_read_back(tmp_path, capsys):
     assert main(args) == 1  # exists, no --force
     assert "already exists" in capsys.readouterr().err
 
-    # The decoded video frames are the rendered frames, within codec error.
+    # Train on what the policy will see: the frames the reader gives back are the frames the
+    # environment renders at evaluation, pixel for pixel (lossless storage).
     with MetaWorldEnv("button-press-topdown-v3", image_size=64) as env:
         original, _ = record_demo(env, expert_policy("button-press-topdown-v3"), 3, 0.0,
                                   np.random.default_rng(0))
@@ -74,15 +75,8 @@ def test_cli_collect_and_read_back(tmp_path, capsys):
     np.testing.assert_allclose(b["actions"][:, 0], original.actions, atol=1e-6)
     decoded = b["images"]["corner2"][:, 0].astype(np.int16)
     frames = original.images["corner2"].astype(np.int16)
-    # 4:2:0 chroma on unantialiased 64 px renders costs ~6 grey levels on average (crf 20).
-    assert np.abs(decoded - frames).mean() < 8.0
-    step = np.abs(frames[1:] - frames[:-1]).mean(axis=(1, 2, 3))
-    err = np.abs(decoded[1:] - frames[1:]).mean(axis=(1, 2, 3))
-    err_shifted = np.abs(decoded[1:] - frames[:-1]).mean(axis=(1, 2, 3))
-    # Frames are where they belong: each is nearer its own original than the previous one
-    # wherever the scene visibly moved.
-    moving = step > 2.0
-    assert moving.sum() > 10 and (err[moving] < err_shifted[moving]).all()
+    gap = np.abs(decoded - frames)
+    assert gap.max() == 0, f"train/eval pixel gap: max {gap.max()}, mean {gap.mean():.3f} grey levels"
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert episodes[1]["dataset_from_index"] == original.length
 

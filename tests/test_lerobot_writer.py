@@ -46,7 +46,8 @@ def test_layout_and_metadata(tmp_path):
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
     video = info["features"]["observation.images.corner2"]
     assert video["dtype"] == "video" and video["shape"] == [32, 32, 3]
-    assert video["info"]["video.codec"] == "h264" and video["info"]["video.pix_fmt"] == "yuv420p"
+    # lossless RGB H.264 (what lerobot's decoders read back exactly)
+    assert video["info"]["video.codec"] == "h264" and video["info"]["video.pix_fmt"] == "gbrp"
     for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert key in info["features"]
     assert (root / "videos/observation.images.corner2/chunk-000/file-000.mp4").stat().st_size > 0

@@ -65,8 +65,8 @@ def test_images_match_originals_and_are_upright(dataset):
     for camera in ("corner2", "wrist"):
         original = np.concatenate([e.images[camera] for e in episodes]).astype(np.int16)
         decoded = b["images"][camera][:, 0].astype(np.int16)
-        # H.264 4:2:0 at crf 20 on sharp synthetic edges: a few grey levels on average.
-        assert np.abs(decoded - original).mean() < 5.0
+        # lossless storage: the frames come back exactly
+        assert np.abs(decoded - original).max() == 0
         # Each decoded frame is closest to its own original, not to a neighbour.
         err = np.abs(decoded[:, None] - original[None]).mean(axis=(2, 3, 4))
         np.testing.assert_array_equal(err.argmin(axis=1), np.arange(len(original)))

@@ -15,11 +15,15 @@ import numpy as np
 
 from arpctl.util.errors import DataError
 
-CODEC = "libx264"
-PIX_FMT = "yuv420p"
+# Dataset frames are stored losslessly: H.264 in RGB (libx264rgb, qp 0, High 4:4:4 Predictive). A
+# 4:2:0 encode at crf 20 turned reach's 1-2 pixel red goal at 64 px into grey, so training frames
+# lacked what the policy sees at evaluation. lerobot 0.6.1 decodes this exactly (torchcodec and pyav).
+# Rollout videos are for people: ordinary 4:2:0 H.264, a tenth of the size.
+LOSSLESS = {"codec": "libx264rgb", "pix_fmt": "rgb24", "stored_pix_fmt": "gbrp",
+            "options": {"qp": "0", "g": "2", "preset": "veryfast", "bf": "0"}}
 # Small GOP: random access (LeRobot decodes a few frames per sample) stays cheap.
-# crf 20 keeps 128x128 renders within a few grey levels of the original.
-ENCODER_OPTIONS = {"crf": "20", "g": "2", "preset": "veryfast", "bf": "0"}
+VIEWING = {"codec": "libx264", "pix_fmt": "yuv420p", "stored_pix_fmt": "yuv420p",
+           "options": {"crf": "20", "g": "2", "preset": "veryfast", "bf": "0"}}
 
 
 def _rate(fps: float) -> Fraction:
@@ -29,19 +33,22 @@ def _rate(fps: float) -> Fraction:
 class VideoWriter:
     """Append RGB frames to one mp4; `close()` returns LeRobot's `info` block for the feature."""
 
-    def __init__(self, path: str | os.PathLike, fps: float, width: int, height: int):
+    def __init__(self, path: str | os.PathLike, fps: float, width: int, height: int, lossless: bool = True):
         import av  # heavy; only when writing
 
-        if width % 2 or height % 2:
-            raise DataError(f"{path}: image size {height}x{width} must be even for {PIX_FMT} video")
+        self.encoding = LOSSLESS if lossless else VIEWING
+        if not lossless and (width % 2 or height % 2):
+            raise DataError(f"{path}: image size {height}x{width} must be even for 4:2:0 video")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.fps, self.width, self.height = fps, width, height
         self.frames = 0
         self._av = av
         self._container = av.open(str(self.path), mode="w")
-        self._stream = self._container.add_stream(CODEC, rate=_rate(fps), options=ENCODER_OPTIONS)
-        self._stream.width, self._stream.height, self._stream.pix_fmt = width, height, PIX_FMT
+        self._stream = self._container.add_stream(self.encoding["codec"], rate=_rate(fps),
+                                                  options=self.encoding["options"])
+        self._stream.width, self._stream.height = width, height
+        self._stream.pix_fmt = self.encoding["pix_fmt"]
 
     def write(self, frames: np.ndarray) -> None:
         """`frames (T, height, width, 3) uint8`."""
@@ -59,7 +66,7 @@ class VideoWriter:
             "video.height": self.height,
             "video.width": self.width,
             "video.codec": "h264",
-            "video.pix_fmt": PIX_FMT,
+            "video.pix_fmt": self.encoding["stored_pix_fmt"],
             "video.is_depth_map": False,
             "video.fps": self.fps,
             "video.channels": 3,
@@ -84,7 +91,7 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path
     if h % 2 or w % 2:
         frames = np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    writer = VideoWriter(tmp, fps, width=frames.shape[2], height=frames.shape[1])
+    writer = VideoWriter(tmp, fps, width=frames.shape[2], height=frames.shape[1], lossless=False)
     try:
         writer.write(frames)
         writer.close()
