@@ -98,12 +98,17 @@ class HeadConfig:
     flow_steps: int = 10
     lambda_k: float = 1.0             # logistic warm-up lambda(n) = 1/(1+exp(-k(n-t0)))
     lambda_t0: float = 5.0
+    # the base chunk the head learns to refine: decoded from the teacher-forced argmax tokens, from
+    # greedily generated tokens (the base it refines at inference), or half of each per batch
+    base: str = "teacher"             # teacher | generated | mixed
 
     def validate(self) -> None:
         if self.name not in ("none", "mlp", "irh", "ddpm", "flow"):
             raise UsageError(f"--head: expected none, mlp, irh, ddpm or flow, got {self.name!r}")
         if self.irh_steps < 1:
             raise UsageError(f"--irh-steps: expected >= 1, got {self.irh_steps}")
+        if self.base not in ("teacher", "generated", "mixed"):
+            raise UsageError(f"--head-base: expected teacher, generated or mixed, got {self.base!r}")
         if not 0.0 <= self.rho_fix < 1.0:
             raise UsageError(f"rho_fix: expected 0 <= rho_fix < 1, got {self.rho_fix}")
 
@@ -167,9 +172,13 @@ def legacy_bf16(value) -> str:
     raise UsageError(f"train.bf16: expected true, false or auto, got {value!r}")
 
 
+POLICIES = ("arp", "bc")
+
+
 @dataclass
 class RunConfig:
     dataset: str = ""
+    policy: str = "arp"               # arp | bc (the plain behaviour-cloning baseline: no tokenizer)
     stage: str = "all"                # tokenizer | policy | all
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
@@ -184,6 +193,10 @@ class RunConfig:
         self.train.validate()
         if self.stage not in ("tokenizer", "policy", "all"):
             raise UsageError(f"--stage: expected tokenizer, policy or all, got {self.stage!r}")
+        if self.policy not in POLICIES:
+            raise UsageError(f"--policy: expected {' or '.join(POLICIES)}, got {self.policy!r}")
+        if self.policy == "bc" and self.stage == "tokenizer":
+            raise UsageError("--policy bc has no tokenizer: --stage tokenizer does not apply")
         if self.train.execute_steps > self.tokenizer.horizon:
             raise UsageError(f"--execute-steps {self.train.execute_steps} exceeds the chunk length "
                              f"{self.tokenizer.horizon}")
@@ -200,7 +213,7 @@ FLAGS = {
     "align_weight": ("align", "weight"), "align_temperature": ("align", "temperature"),
     "head": ("head", "name"), "irh_steps": ("head", "irh_steps"), "rho_fix": ("head", "rho_fix"),
     "ddpm_steps": ("head", "ddpm_infer_steps"), "flow_steps": ("head", "flow_steps"),
-    "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"),
+    "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"), "head_base": ("head", "base"),
     "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),

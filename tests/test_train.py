@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from safetensors.torch import load_file
 
 from arpctl.cli import main
@@ -162,3 +163,58 @@ def test_existing_run_and_action_dim_mismatch(demos, tmp_path, capsys):
     assert "action dimension 3" in capsys.readouterr().err
     assert train(demos, run, "--resume", "--quantizer", "vq") == 2
     assert "quantizer" in capsys.readouterr().err
+
+
+def test_state_normaliser_floors_a_nearly_constant_state():
+    from arpctl.data.meta import DatasetMeta
+    from arpctl.models.policy import STATE_STD_FLOOR, Normalizer
+
+    meta = DatasetMeta(action_dim=1, state_dim=2, cameras=[], image_shape=[0, 0], tasks=["t"], fps=10.0,
+                       action_low=[-1.0], action_high=[1.0], state_mean=[0.0, 0.5], state_std=[0.2, 1e-4])
+    norm = Normalizer(meta)
+    jitter = torch.tensor([[0.0, 0.5 + 1e-4]])
+    # the moving dimension is standardised; the near-constant one's jitter is not blown up 10,000x
+    assert norm.states(torch.tensor([[0.2, 0.5]]))[0, 0].item() == pytest.approx(1.0)
+    assert norm.states(jitter)[0, 1].item() == pytest.approx(1e-4 / STATE_STD_FLOOR, rel=1e-2)
+
+
+def test_bc_baseline_trains_without_a_tokenizer_and_evaluates_offline(demos, tmp_path, capsys):
+    run = tmp_path / "bc"
+    assert train(demos, run, "--policy", "bc", "--policy-epochs", "10", "--steps-per-epoch", "4",
+                 "--policy-lr", "3e-3", "--json") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["config"]["policy"] == "bc" and "tokenizer" not in summary["stages"]
+    assert not (run / "tokenizer").exists() and (run / "policy" / "state.json").is_file()
+    history = metrics(run, "policy")
+    assert len(history) == 10 and not metrics(run, "tokenizer")
+    # it learns: the regression error falls, and held-out chunks beat the untrained start
+    assert history[-1]["train/action_l1"] < 0.85 * history[0]["train/action_l1"]
+    assert history[-1]["val/refined_l1"] < history[0]["val/refined_l1"]
+    assert main(["eval", str(run), "--dataset", str(demos)]) == 0
+    offline = json.loads(capsys.readouterr().out)
+    assert offline["refined_l1"] == pytest.approx(history[-1]["val/refined_l1"], rel=1e-4)
+
+
+@pytest.mark.parametrize("extra", [["--stage", "tokenizer"], ["--tokenizer-from", "elsewhere"]])
+def test_bc_baseline_refuses_tokenizer_options(demos, tmp_path, capsys, extra):
+    assert train(demos, tmp_path / "bc", "--policy", "bc", *extra) == 2
+    assert "--policy bc" in capsys.readouterr().err
+    assert not (tmp_path / "bc").exists()
+
+
+def test_head_base_generated_refines_what_inference_decodes(demos, tmp_path):
+    """With head.base=generated the head trains on the chunk decoded from greedy generation."""
+    from arpctl.train.run_folder import load_policy, read_run_config
+
+    run = tmp_path / "arp"
+    assert train(demos, run, "--tokenizer-epochs", "1", "--policy-epochs", "1", "--steps-per-epoch", "1",
+                 "--head-base", "generated") == 0
+    cfg, meta, _ = read_run_config(run)
+    assert cfg.head.base == "generated"
+    policy = load_policy(run, cfg, meta)
+    context = torch.randn(5, 3, cfg.prior.dim)
+    teacher = torch.zeros(5, policy.tokenizer.num_tokens, dtype=torch.long)
+    greedy, _ = policy.prior.generate(context, temperature=0.0)
+    assert torch.equal(policy._base_tokens(context, teacher), greedy)
+    policy.cfg.head.base = "teacher"
+    assert torch.equal(policy._base_tokens(context, teacher), teacher)

@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="the run folder to create (or resume)")
     p.add_argument("--stage", choices=["all", "tokenizer", "policy"], default="all",
                    help="what to train (policy: on top of the finished tokenizer in --out) [all]")
+    p.add_argument("--policy", choices=["arp", "bc"],
+                   help="arp, or bc: the plain behaviour-cloning baseline (the same observation encoder and "
+                        "data, a chunk of actions regressed directly, no tokenizer) [arp]")
     p.add_argument("--tokenizer-from", metavar="RUN",
                    help="reuse the finished Stage I of another run (same Stage I options) instead of training one")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
@@ -60,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--head", choices=["none", "mlp", "irh", "ddpm", "flow"], help="[irh]")
     s2.add_argument("--irh-steps", type=int, help="IRH refinement steps k [2]")
     s2.add_argument("--rho-fix", type=float, help="IRH fixed refinement step [0.9]")
+    s2.add_argument("--head-base", choices=["teacher", "generated", "mixed"],
+                    help="the base chunk the head trains on: from teacher-forced argmax tokens, from generated "
+                         "tokens (as at inference), or half of each [teacher]")
     s2.add_argument("--ddpm-steps", type=int, help="DDPM inference steps [100]")
     s2.add_argument("--flow-steps", type=int, help="flow-matching Euler steps [10]")
     s2.add_argument("--lambda-k", type=float, help="slope k of lambda(n) = 1/(1+exp(-k(n-t0))) [1.0]")

@@ -23,6 +23,9 @@ from arpctl.models.prior import SkillPrior
 from arpctl.models.tokenizer import SkillTokenizer
 
 
+STATE_STD_FLOOR = 1e-2  # in the state's own units (1 cm, 0.6 degrees, 1% of a [0, 1] gripper)
+
+
 class Normalizer(nn.Module):
     def __init__(self, meta: DatasetMeta):
         super().__init__()
@@ -33,7 +36,10 @@ class Normalizer(nn.Module):
         self.register_buffer("action_center", (high + low) / 2)
         self.register_buffer("action_half_span", span / 2)
         self.register_buffer("state_mean", torch.tensor(meta.state_mean, dtype=torch.float32))
-        self.register_buffer("state_std", torch.tensor(meta.state_std, dtype=torch.float32).clamp_min(1e-3))
+        # A state that barely moves over the whole dataset (reach's gripper: std ~1e-3) carries no
+        # signal; dividing by its std would blow its sensor jitter up ~1000x. Floor at STATE_STD_FLOOR.
+        std = torch.tensor(meta.state_std, dtype=torch.float32).clamp_min(STATE_STD_FLOOR)
+        self.register_buffer("state_std", std)
 
     def actions(self, a: torch.Tensor) -> torch.Tensor:
         return (a - self.action_center) / self.action_half_span
@@ -52,12 +58,12 @@ def to_tensors(batch: dict) -> dict:
     return out
 
 
-def _observation_encoder(cfg: RunConfig, meta: DatasetMeta) -> ObservationEncoder:
+def observation_encoder(cfg: RunConfig, meta: DatasetMeta) -> ObservationEncoder:
     return ObservationEncoder(meta.cameras, tuple(meta.image_shape), meta.state_dim, cfg.train.history,
                               cfg.vision, cfg.prior.dim)
 
 
-def _masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
     weight = (~is_pad).unsqueeze(-1).to(pred.dtype)
     return ((pred - target).abs() * weight).sum() / (weight.sum() * pred.shape[-1]).clamp_min(1.0)
 
@@ -78,7 +84,7 @@ class SkillModel(nn.Module):
             raise ValueError("alignment and the obs-cond decoder need a dataset with camera images")
         tok_cfg.obs_dim = cfg.vision.visual_dim if self.obs_cond else 0
         self.tokenizer = SkillTokenizer(tok_cfg, obs_dim=tok_cfg.obs_dim)
-        self.obs_encoder = _observation_encoder(cfg, meta) if needs_obs else None
+        self.obs_encoder = observation_encoder(cfg, meta) if needs_obs else None
         self.alignment = None
         if self.aligned:
             with torch.no_grad():
@@ -95,7 +101,7 @@ class SkillModel(nn.Module):
         actions = self.normalizer.actions(batch["actions"])
         visual = self.visual(batch)
         out = self.tokenizer(actions, obs_emb=visual if self.obs_cond else None)
-        recon = _masked_l1(out.recon.float(), actions, batch["action_is_pad"])
+        recon = masked_l1(out.recon.float(), actions, batch["action_is_pad"])
         loss = recon + out.quant.aux_loss
         logs = {"recon_l1": recon.item(), "quant_aux": float(out.quant.aux_loss.detach()),
                 **{f"quant_{k}": v for k, v in out.quant.logs.items()}}
@@ -113,8 +119,8 @@ class SkillModel(nn.Module):
         out = self.tokenizer(actions, obs_emb=visual if self.obs_cond else None)
         valid = ~batch["action_is_pad"]
         mean_action = actions[valid].mean(0)
-        logs = {"recon_l1": _masked_l1(out.recon.float(), actions, batch["action_is_pad"]).item(),
-                "mean_action_l1": _masked_l1(mean_action.expand_as(actions), actions, batch["action_is_pad"]).item(),
+        logs = {"recon_l1": masked_l1(out.recon.float(), actions, batch["action_is_pad"]).item(),
+                "mean_action_l1": masked_l1(mean_action.expand_as(actions), actions, batch["action_is_pad"]).item(),
                 **{f"quant_{k}": v for k, v in out.quant.logs.items()}}
         if self.alignment is not None:
             logs.update(self.alignment(out.latent, visual)[1])
@@ -133,7 +139,7 @@ class ARPPolicy(nn.Module):
         # the obs-cond decoder keeps the Stage I encoder it was trained with, frozen
         self.decoder_obs_encoder = (copy.deepcopy(skill.obs_encoder).requires_grad_(False)
                                     if self.obs_cond else None)
-        self.obs_encoder = _observation_encoder(cfg, meta)
+        self.obs_encoder = observation_encoder(cfg, meta)
         if skill.obs_encoder is not None:
             # the (aligned) Stage I vision encoder is the one Stage II starts from
             self.obs_encoder.load_state_dict(skill.obs_encoder.state_dict())
@@ -179,20 +185,35 @@ class ARPPolicy(nn.Module):
         actions = self.normalizer.actions(batch["actions"])
         with torch.no_grad():
             target_tokens = self.tokenizer.tokenize(actions)
-        logits, cond = self.prior(self.context(batch), target_tokens)
+        context = self.context(batch)
+        logits, cond = self.prior(context, target_tokens)
         logits = logits.float()
         ce = F.cross_entropy(logits.flatten(0, 1), target_tokens.flatten())
         with torch.no_grad():
-            # a_base is decoded from the prior's own (teacher-forced) predictions, as at inference
+            # a_base is decoded from the prior's own predictions: teacher-forced argmax, or the
+            # greedy generation inference refines (cfg.head.base)
             predicted = logits.argmax(-1)
-            base = self._decode(predicted, batch)
+            base = self._decode(self._base_tokens(context, predicted), batch)
         residual = actions - base
         refine, head_logs = self.head.loss(cond.float(), base, residual)
         loss = ce + refine_weight * refine
         logs = {"prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
-                "refine_loss": float(refine.detach()), "base_l1": _masked_l1(base, actions, batch["action_is_pad"]).item(),
+                "refine_loss": float(refine.detach()), "base_l1": masked_l1(base, actions, batch["action_is_pad"]).item(),
                 **{f"head_{k}": v for k, v in head_logs.items()}}
         return loss, logs
+
+    def _base_tokens(self, context: torch.Tensor, teacher_forced: torch.Tensor) -> torch.Tensor:
+        mode = self.cfg.head.base
+        if mode == "teacher":
+            return teacher_forced
+        was_training = self.prior.training
+        self.prior.eval()  # generation as at inference: no dropout
+        generated, _ = self.prior.generate(context.detach(), temperature=0.0)
+        self.prior.train(was_training)
+        if mode == "generated":
+            return generated
+        pick = torch.rand(generated.shape[0], 1, device=generated.device) < 0.5
+        return torch.where(pick, generated, teacher_forced)
 
     @torch.inference_mode()
     def predict(self, batch: dict, generator: torch.Generator | None = None, greedy: bool = False) -> dict:
@@ -220,5 +241,5 @@ class ARPPolicy(nn.Module):
         pred = self.predict(batch, greedy=True)
         is_pad = batch["action_is_pad"]
         return {"token_acc": (pred["tokens"] == target).float().mean().item(),
-                "base_l1": _masked_l1(pred["base"], actions, is_pad).item(),
-                "refined_l1": _masked_l1(pred["refined"], actions, is_pad).item()}
+                "base_l1": masked_l1(pred["base"], actions, is_pad).item(),
+                "refined_l1": masked_l1(pred["refined"], actions, is_pad).item()}

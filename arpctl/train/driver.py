@@ -48,7 +48,11 @@ def build_config(args: argparse.Namespace, base: RunConfig | None = None) -> Run
         apply_override(cfg, assignment)
     cfg.dataset = str(args.dataset)
     cfg.stage = args.stage
+    if getattr(args, "policy", None):
+        cfg.policy = args.policy
     cfg.validate()
+    if cfg.policy == "bc" and getattr(args, "tokenizer_from", None):
+        raise UsageError("--tokenizer-from: --policy bc has no tokenizer")
     return cfg
 
 
@@ -162,10 +166,11 @@ def train_from_args(args: argparse.Namespace, make_evaluator: EvaluatorFactory) 
 
     if args.tokenizer_from:
         _copy_tokenizer(Path(args.tokenizer_from), run_dir, cfg)
-    if cfg.stage in ("tokenizer", "all") and not stage_done(run_dir, "tokenizer"):
-        skill = train_tokenizer(run_dir, cfg, ds, meta, split, progress)
+    uses_tokenizer = cfg.policy != "bc"
+    if uses_tokenizer and cfg.stage in ("tokenizer", "all") and not stage_done(run_dir, "tokenizer"):
+        train_tokenizer(run_dir, cfg, ds, meta, split, progress)
     if cfg.stage in ("policy", "all"):
-        skill = load_tokenizer(run_dir, cfg, meta)
+        skill = load_tokenizer(run_dir, cfg, meta) if uses_tokenizer else None
         evaluator = make_evaluator(run_dir, cfg, meta, progress)
         if evaluator is not None:
             from arpctl.train.checkpoint import stage_state

@@ -23,7 +23,8 @@ from arpctl.train.devices import resolve_precision
 from arpctl.config import RunConfig
 from arpctl.util.fsutil import atomic_write_bytes
 from arpctl.data.meta import DatasetMeta
-from arpctl.models.policy import ARPPolicy, SkillModel, to_tensors
+from arpctl.models import build_policy
+from arpctl.models.policy import SkillModel, to_tensors
 from arpctl.util.progress import Progress
 from arpctl.train.schedules import cosine_lr, refine_weight
 
@@ -189,11 +190,11 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
     return model
 
 
-def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split, skill: SkillModel,
-                 evaluator=None, progress: bool = True) -> ARPPolicy:
+def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split, skill: SkillModel | None,
+                 evaluator=None, progress: bool = True) -> torch.nn.Module:
     # a seed of its own, so Stage II is the same whether Stage I ran in this process or not
     torch.manual_seed(cfg.train.seed + 1)
-    policy = ARPPolicy(cfg, meta, skill)
+    policy = build_policy(cfg, meta, skill)
     trainer = StageTrainer(run_dir, "policy", policy, cfg, ds, split, cfg.train.policy_epochs,
                            cfg.train.policy_lr, progress)
     head = cfg.head

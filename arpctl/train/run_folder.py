@@ -5,10 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from arpctl.config import RunConfig, from_dict
 from arpctl.data.meta import DatasetMeta
-from arpctl.models.policy import ARPPolicy, SkillModel
+import torch
+
+from arpctl.models import build_policy
+from arpctl.models.policy import SkillModel
 from arpctl.train.checkpoint import load_stage, stage_state
 from arpctl.util.errors import ArpctlError
 from arpctl.util.fsutil import read_json
@@ -50,9 +52,8 @@ def load_tokenizer(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> SkillMod
     return model.eval()
 
 
-def load_policy(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> ARPPolicy:
-    skill = SkillModel(cfg, meta)
-    policy = ARPPolicy(cfg, meta, skill)
+def load_policy(run_dir: Path, cfg: RunConfig, meta: DatasetMeta) -> torch.nn.Module:
+    policy = build_policy(cfg, meta)
     load_stage(run_dir / "policy", policy, None)
     return policy.eval()
 
@@ -62,6 +63,8 @@ def describe_run(run_dir: Path) -> dict:
     cfg, meta, doc = read_run_config(run_dir)
     stages = {}
     for stage in STAGES:
+        if stage == "tokenizer" and cfg.policy == "bc":
+            continue  # the BC baseline has no Stage I
         state = stage_state(run_dir / stage)
         stages[stage] = ({"status": "not started"} if state is None else
                          {"status": "done" if state.get("done") else "interrupted",
@@ -80,9 +83,12 @@ def describe_run(run_dir: Path) -> dict:
 def format_run(summary: dict) -> str:
     """The human view of describe_run(): one line per stage, then the Meta-World score."""
     cfg = summary["config"]
-    lines = [f"{summary['run']}: {cfg['tokenizer']['quantizer']} tokenizer, "
-             f"{cfg['tokenizer']['decoder']} decoder, align weight {cfg['align']['weight']}, "
-             f"head {cfg['head']['name']}; dataset {summary['dataset']}"]
+    if cfg.get("policy", "arp") == "bc":
+        what = "plain BC baseline (no tokenizer)"
+    else:
+        what = (f"{cfg['tokenizer']['quantizer']} tokenizer, {cfg['tokenizer']['decoder']} decoder, "
+                f"align weight {cfg['align']['weight']}, head {cfg['head']['name']}")
+    lines = [f"{summary['run']}: {what}; dataset {summary['dataset']}"]
     for stage, info in summary["stages"].items():
         metrics = info.get("last_metrics", {})
         shown = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items()
