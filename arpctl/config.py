@@ -122,7 +122,10 @@ class TrainConfig:
     # epochs halve the reconstruction error of 20; Stage II at lr 1e-3 for 100 epochs refines, 3e-4 for 30 did not)
     tokenizer_epochs: int = 100
     policy_epochs: int = 100
-    lr: float = 1e-3
+    # Stage I at 1e-3 saturated FSQ's tanh within the first epoch on reach-v3: every chunk one code
+    # (perplexity 1.0, reconstruction no better than the mean action). 3e-4: perplexity 13, L1 0.032;
+    # 1e-4 (QueST's): perplexity 32, L1 0.025 after 30 epochs (measured, same data)
+    lr: float = 1e-4
     policy_lr: float = 1e-3
     weight_decay: float = 1e-4
     min_lr_ratio: float = 0.1         # cosine to lr * ratio

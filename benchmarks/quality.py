@@ -1,11 +1,13 @@
-"""Meta-World success of the default ARP (FSQ + alignment + 2-step IRH) on the paper's protocol, as JSON.
+"""Meta-World success of the default ARP and of the plain BC baseline, same data, same protocol, as JSON.
 
-For each task: 10 scripted demos, train on this CPU, 20 evaluation episodes on fresh object positions
-every few policy epochs, score = mean of the top-5 success rates over training (the paper's
-Meta-World protocol). Goal: at least the paper's Easy-group average (91.5%).
+For each task: 10 scripted demos; ARP (FSQ + alignment + 2-step IRH) and `--policy bc` (the same
+observation encoder, a chunk regressed directly) train on this CPU with the same Stage II budget and
+are evaluated on the same fresh object positions: 20 episodes every few policy epochs, score = mean of
+the top-5 success rates over training (the paper's Meta-World protocol). Goals: ARP beats BC on every
+task, by 10 points on average; the paper's Easy (91.5%) and Hard (65.8%) group averages.
 
-  python benchmarks/quality.py --quick        # one seed
-  python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 button-press-topdown-v3
+  python benchmarks/quality.py --quick        # one seed, the five dev tasks
+  python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 --policies arp
 """
 
 from __future__ import annotations
@@ -21,10 +23,14 @@ from pathlib import Path
 
 from arpctl.cli import main as _arpctl_main
 
-TASKS = ["reach-v3", "drawer-open-v3", "button-press-topdown-v3"]
-PAPER_EASY = 0.915
-# the plain behaviour-cloning baseline measured on this kind of machine (REFERENCE.md), seed 0
-BC_BASELINE = {"reach-v3": 0.25, "drawer-open-v3": 0.95, "button-press-topdown-v3": 1.0}
+# the dev tasks: three Easy, one Medium, one Hard (REFERENCE.md's groups)
+TASKS = ["reach-v3", "drawer-open-v3", "button-press-topdown-v3", "sweep-into-v3", "assembly-v3"]
+GROUP = {"reach-v3": "easy", "drawer-open-v3": "easy", "button-press-topdown-v3": "easy",
+         "sweep-into-v3": "medium", "assembly-v3": "hard"}
+PAPER = {"easy": 0.915, "medium": 0.713, "hard": 0.658}
+# an external plain behaviour-cloning CNN measured on this kind of machine (REFERENCE.md), seed 0:
+# the in-tree baseline (--policy bc) should at least match it
+BC_REFERENCE = {"reach-v3": 0.25, "drawer-open-v3": 0.95, "button-press-topdown-v3": 1.0}
 
 
 def arpctl(argv: list[str]) -> int:
@@ -33,26 +39,48 @@ def arpctl(argv: list[str]) -> int:
         return _arpctl_main(argv)
 
 
-def run_cell(work: Path, task: str, seed: int, args) -> dict:
+def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
     data = work / f"data-{task}-{args.image_size}"
     if not (data / "meta" / "info.json").is_file():
         code = arpctl(["collect", "metaworld", "--task", task, "--episodes", str(args.demos), "--out", str(data),
                        "--image-size", str(args.image_size), "--no-progress"])
         if code:
             raise SystemExit(f"collect {task} failed ({code})")
-    run = work / f"run-{task}-seed{seed}"
+    run = work / f"run-{policy}-{task}-seed{seed}"
     start = time.monotonic()
-    code = arpctl(["train", str(data), "--out", str(run), "--force", "--seed", str(seed), "--val-episodes", "0",
+    code = arpctl(["train", str(data), "--out", str(run), "--force", "--policy", policy,
+                   "--seed", str(seed), "--val-episodes", "0",
                    "--tokenizer-epochs", str(args.tokenizer_epochs), "--policy-epochs", str(args.policy_epochs),
                    "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
                    "--no-plot", *(["--no-progress"] if not args.progress else []), *args.extra])
     if code:
-        raise SystemExit(f"train {task} seed {seed} failed ({code})")
+        raise SystemExit(f"train {policy} {task} seed {seed} failed ({code})")
     evals = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     rates = [e["success_rate"] for e in evals]
-    return {"task": task, "seed": seed, "minutes": round((time.monotonic() - start) / 60, 2),
+    return {"policy": policy, "task": task, "seed": seed, "minutes": round((time.monotonic() - start) / 60, 2),
             "score_top5": statistics.mean(sorted(rates, reverse=True)[:5]), "last": rates[-1],
             "curve": rates, "run": str(run)}
+
+
+def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
+    """Per policy: the mean top-5 score per task and per difficulty group; ARP against BC."""
+    out: dict = {}
+    for policy in policies:
+        mine = [c for c in cells if c["policy"] == policy]
+        per_task = {t: statistics.mean(c["score_top5"] for c in mine if c["task"] == t) for t in tasks}
+        groups = {g: statistics.mean(v for t, v in per_task.items() if GROUP.get(t) == g)
+                  for g in PAPER if any(GROUP.get(t) == g for t in per_task)}
+        out[policy] = {"per_task_score_top5": per_task, "average": statistics.mean(per_task.values()),
+                       "groups": groups,
+                       "meets_paper": {g: v >= PAPER[g] for g, v in groups.items()}}
+    if "arp" in out and "bc" in out:
+        arp, bc = out["arp"]["per_task_score_top5"], out["bc"]["per_task_score_top5"]
+        out["arp_vs_bc"] = {"points_per_task": {t: round(100 * (arp[t] - bc[t]), 1) for t in tasks},
+                            "points_average": round(100 * (out["arp"]["average"] - out["bc"]["average"]), 1),
+                            "ratio_average": (out["arp"]["average"] / out["bc"]["average"]
+                                              if out["bc"]["average"] else None),
+                            "beats_on_every_task": all(arp[t] > bc[t] for t in tasks)}
+    return out
 
 
 def main() -> None:
@@ -60,8 +88,9 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="one seed")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--tasks", nargs="+", default=TASKS)
+    p.add_argument("--policies", nargs="+", default=["arp", "bc"], choices=["arp", "bc"])
     p.add_argument("--demos", type=int, default=10)
-    p.add_argument("--image-size", type=int, default=64, help="camera resolution (64: the budget fits 15 minutes) [64]")
+    p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
     p.add_argument("--tokenizer-epochs", type=int, default=100)
     p.add_argument("--policy-epochs", type=int, default=100)
     p.add_argument("--eval-every", type=int, default=10)
@@ -72,18 +101,18 @@ def main() -> None:
     args = p.parse_args()
     seeds = 1 if args.quick else args.seeds
     work = Path(args.work or tempfile.mkdtemp(prefix="arpctl-quality-"))
-    cells = [run_cell(work, task, seed, args) for task in args.tasks for seed in range(seeds)]
-    for cell in cells:
-        print(json.dumps(cell), file=sys.stderr)
-    per_task = {t: statistics.mean(c["score_top5"] for c in cells if c["task"] == t) for t in args.tasks}
-    average = statistics.mean(per_task.values())
+    cells = []
+    for task in args.tasks:
+        for seed in range(seeds):
+            for policy in args.policies:
+                cells.append(run_cell(work, task, seed, policy, args))
+                print(json.dumps(cells[-1]), file=sys.stderr)
     print(json.dumps({
         "benchmark": "quality", "seeds": seeds, "demos": args.demos, "image_size": args.image_size,
         "budget": {"tokenizer_epochs": args.tokenizer_epochs, "policy_epochs": args.policy_epochs,
-                   "eval_every": args.eval_every, "eval_episodes": args.eval_episodes},
-        "per_task_score_top5": per_task, "average": average, "goal": PAPER_EASY, "meets_goal": average >= PAPER_EASY,
-        "bc_baseline_reference": BC_BASELINE, "cells": cells,
-        "max_minutes_per_cell": max(c["minutes"] for c in cells)}, indent=2))
+                   "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "extra": args.extra},
+        **summarize(cells, args.tasks, args.policies), "paper": PAPER, "bc_reference": BC_REFERENCE,
+        "cells": cells, "max_minutes_per_cell": max(c["minutes"] for c in cells)}, indent=2))
 
 
 if __name__ == "__main__":

@@ -218,3 +218,15 @@ def test_head_base_generated_refines_what_inference_decodes(demos, tmp_path):
     assert torch.equal(policy._base_tokens(context, teacher), greedy)
     policy.cfg.head.base = "teacher"
     assert torch.equal(policy._base_tokens(context, teacher), teacher)
+
+
+def test_a_collapsed_codebook_is_reported(demos, tmp_path, caplog):
+    import logging
+
+    # lr 0.3 saturates FSQ's tanh at once: every chunk gets one code
+    with caplog.at_level(logging.WARNING, logger="arpctl"):
+        assert train(demos, tmp_path / "run", "--stage", "tokenizer", "--tokenizer-epochs", "5",
+                     "--steps-per-epoch", "2", "--lr", "0.3", "--align-weight", "0") == 0
+    last = metrics(tmp_path / "run", "tokenizer")[-1]
+    assert last["val/quant_perplexity"] < 1.5
+    assert "codebook collapsed" in caplog.text

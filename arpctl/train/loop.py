@@ -184,10 +184,23 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
         # without held-out episodes, report on a fixed spread of 256 training samples (cheap, comparable)
         ids = split.val if len(split.val) else split.train[np.linspace(0, len(split.train) - 1,
                                                                        min(256, len(split.train))).astype(int)]
-        return evaluate_in_batches(model.evaluate, ds, ids, 256)
+        logs = evaluate_in_batches(model.evaluate, ds, ids, 256)
+        warn_if_collapsed(epoch, logs, cfg.train.lr)
+        return logs
 
     trainer.run(lambda batch, epoch: model.loss(batch), validate)
     return model
+
+
+COLLAPSE_PERPLEXITY = 1.5   # fewer than ~1.5 codes in use: the tokens say nothing about the chunk
+
+
+def warn_if_collapsed(epoch: int, logs: dict, lr: float) -> None:
+    """Say so once when the codebook has collapsed (a saturated FSQ tanh, dead VQ codes): ARP then
+    degenerates into its refinement head alone, which no success rate would reveal."""
+    if epoch == 4 and logs.get("quant_perplexity", COLLAPSE_PERPLEXITY) < COLLAPSE_PERPLEXITY:
+        log.warning("tokenizer: the codebook collapsed (perplexity %.2f after %d epochs): every chunk gets the "
+                    "same tokens; try a lower --lr than %g", logs["quant_perplexity"], epoch + 1, lr)
 
 
 def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split, skill: SkillModel | None,
