@@ -57,9 +57,20 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
         raise SystemExit(f"train {policy} {task} seed {seed} failed ({code})")
     evals = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     rates = [e["success_rate"] for e in evals]
-    return {"policy": policy, "task": task, "seed": seed, "minutes": round((time.monotonic() - start) / 60, 2),
+    seconds = time.monotonic() - start
+    return {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
+            "profile_s": profile(run, seconds),
             "score_top5": statistics.mean(sorted(rates, reverse=True)[:5]), "last": rates[-1],
             "curve": rates, "run": str(run)}
+
+
+def profile(run: Path, seconds: float) -> dict:
+    """Where a cell's wall time went: each stage's training epochs, and the rest (mostly evaluation)."""
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    stages = {stage: round(sum(r["time_s"] for r in records if r.get("stage") == stage), 1)
+              for stage in ("tokenizer", "policy")}
+    return {"stage1_train": stages["tokenizer"], "stage2_train": stages["policy"],
+            "evaluation_and_other": round(seconds - sum(stages.values()), 1)}
 
 
 def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
