@@ -68,7 +68,13 @@ def test_unknown_keys_are_rejected_naming_key_and_file(tmp_path, text, needle):
 @pytest.mark.parametrize("edit, needle", [
     (("fps = 20", 'fps = "fast"'), "fps: expected an integer or a number"),
     (("fps = 20", "fps = true"), "fps: expected"),
-    (("fps = 20", "fps = -5"), "fps: expected a positive number"),
+    (("fps = 20", "fps = -5"), "fps: expected a positive finite number"),
+    (("fps = 20", "fps = nan"), "fps: expected a positive finite number, got nan"),
+    (("fps = 20", "fps = inf"), "fps: expected a positive finite number, got inf"),
+    (("fps = 20", "fps = 20\nmax_age = -inf"), "max_age: expected a positive finite number"),
+    (("fps = 20", 'fps = 20\non_corrupt = "ignore"'), "on_corrupt: expected one of 'stop', 'skip'"),
+    (('topic = "/cam"', 'topic = "/joints"'), "cameras.image.topic: '/joints' is also the state topic"),
+    (('topic = "/cam"', 'topic = "/act"'), "cameras.image.topic: '/act' is also the action topic"),
     (("fps = 20", 'fps = 20\ntime_base = "gps"'), "time_base: expected one of 'log', 'header'"),
     (("fps = 20", 'fps = 20\non_stale = "ignore"'), "on_stale: expected one of"),
     (('topic = "/cam"', 'topic = "/cam"\nresize = [64]'), "cameras.image.resize: expected [height, width]"),
@@ -76,8 +82,6 @@ def test_unknown_keys_are_rejected_naming_key_and_file(tmp_path, text, needle):
     (('topic = "/joints"', 'topic = "/joints"\nfields = ["torque"]'), "'torque' is not one of"),
     (('topic = "/joints"', 'topic = "/joints"\njoints = ["a", "a"]'), "state.joints: has duplicates"),
     (('[action]\ntopic = "/act"', ""), "action: missing"),
-    (("[state]", '[cameras.wrist]\ntopic = "/w"\nresize = [64, 64]\n[state]'),
-     "cameras.wrist.resize: [64, 64] differs from cameras.image's [128, 128]"),
     (('task = "stack"', ""), "task: missing"),
     (('[cameras.image]\ntopic = "/cam"', "cameras = {}"), "cameras: expected at least one"),
 ])
@@ -86,6 +90,13 @@ def test_bad_values_name_the_field(tmp_path, edit, needle):
     with pytest.raises(DataError) as err:
         load_recipe(write(tmp_path, text))
     assert needle in str(err.value)
+
+
+def test_cameras_of_different_sizes(tmp_path):
+    text = MINIMAL.replace("[state]", '[cameras.wrist]\ntopic = "/w"\nresize = [64, 48]\n[state]')
+    recipe = load_recipe(write(tmp_path, text))
+    assert {n: c.resize for n, c in recipe.cameras.items()} == {"image": (128, 128), "wrist": (64, 48)}
+    assert recipe.on_corrupt == "stop"
 
 
 def test_invalid_toml_and_missing_file(tmp_path):

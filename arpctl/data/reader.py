@@ -8,17 +8,22 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
 from arpctl.data.episode import ACTION, IMAGE_PREFIX, STATE
+from arpctl.data.lerobot import DEFAULT_FEATURES
 from arpctl.data.stats import from_json
 from arpctl.data.video import decode_video
 from arpctl.util.errors import DataError
 
+log = logging.getLogger("arpctl")
+
 CACHE_DIRNAME = ".arpctl_cache"
+LEROBOT_COLUMNS = tuple(DEFAULT_FEATURES)  # the per-frame columns every dataset has
 REQUIRED_INFO = ("codebase_version", "fps", "features", "total_episodes", "total_frames",
                  "data_path")
 
@@ -55,19 +60,69 @@ def read_tasks(root: str | os.PathLike) -> list[str]:
     return [by_index[i] for i in range(len(by_index))]
 
 
-def _read_parquet(path: Path, columns: list[str] | None = None):
+def _read_parquet(path: Path, columns: list[str] | None = None, columns_only: list[str] | None = None):
+    """The table at `path`, checked to hold `columns`; `columns_only` reads just those (big image columns stay on disk)."""
     import pyarrow.parquet as pq
 
     if not path.is_file():
         raise DataError(f"{path}: missing")
     try:
-        table = pq.read_table(path)
+        if columns_only:
+            names = pq.read_schema(path).names
+            missing = [c for c in columns_only if c not in names]
+            if missing:
+                raise DataError(f"{path}: column '{missing[0]}' missing")
+        table = pq.read_table(path, columns=columns_only)
+    except DataError:
+        raise
     except Exception as err:  # noqa: BLE001 - pyarrow raises several types for a bad file
         raise DataError(f"{path}: not a readable parquet file ({err})") from None
     for column in columns or []:
         if column not in table.column_names:
             raise DataError(f"{path}: column '{column}' missing")
     return table
+
+
+def _vector_dim(features: dict, key: str, where: Path) -> int:
+    shape = features[key]["shape"]
+    if len(shape) != 1 or not isinstance(shape[0], int) or shape[0] < 0:
+        raise DataError(f"{where}: feature '{key}' has shape {shape}, expected [dim]")
+    return int(shape[0])
+
+
+def _image_hw(feature: dict, key: str, where: Path) -> tuple[int, int]:
+    """(height, width) of a camera feature; its names say the axis order ([h, w, c] or [c, h, w])."""
+    shape, names = feature["shape"], feature.get("names") or ["height", "width", "channels"]
+    if len(shape) != 3 or not all(isinstance(v, int) and v > 0 for v in shape) or len(names) != 3:
+        raise DataError(f"{where}: feature '{key}' has shape {shape}, expected [height, width, 3]")
+    axes = dict(zip(names, shape))
+    h, w, c = (axes.get("height"), axes.get("width"), axes.get("channels", axes.get("channel")))
+    if h is None or w is None:
+        h, w, c = shape
+    if c != 3:
+        raise DataError(f"{where}: feature '{key}' has {c} channels, expected RGB (3)")
+    return int(h), int(w)
+
+
+def _image_of(cell, root: Path, where: str, shape: tuple[int, ...]) -> np.ndarray:
+    """One image-feature cell ({"bytes": PNG/JPEG, "path": ...}, as lerobot stores them) -> RGB uint8."""
+    import cv2
+
+    data = cell.get("bytes") if isinstance(cell, dict) else None
+    if not data and isinstance(cell, dict) and cell.get("path"):
+        file = Path(cell["path"]) if Path(cell["path"]).is_absolute() else root / cell["path"]
+        try:
+            data = file.read_bytes()
+        except OSError:
+            raise DataError(f"{where}: image file {file} missing") from None
+    if not data:
+        raise DataError(f"{where}: no image bytes")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataError(f"{where}: not a decodable image")
+    if image.shape != tuple(shape):
+        raise DataError(f"{where}: image is {image.shape}, info.json says {tuple(shape)}")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def _vectors(table, column: str, dim: int, path: Path) -> np.ndarray:
@@ -92,40 +147,61 @@ class ChunkDataset:
         self.root = Path(root)
         self.horizon, self.history = int(horizon), int(history)
         self.info = info = load_info(self.root)
-        features = info["features"]
-        for key in (ACTION, STATE):
-            if key not in features:
-                raise DataError(f"{self.root / 'meta/info.json'}: feature '{key}' missing")
+        self._read_features(info["features"])
         self.fps = float(info["fps"])
-        self.action_dim = int(features[ACTION]["shape"][0])
-        self.state_dim = int(features[STATE]["shape"][0])
-        self.video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
-        self.cameras = [k[len(IMAGE_PREFIX):] if k.startswith(IMAGE_PREFIX) else k
-                        for k in self.video_keys]
-        # (h, w) of the first camera; each camera's frames keep their own size
-        self.image_shape = (tuple(features[self.video_keys[0]]["shape"][:2])
-                            if self.video_keys else (0, 0))
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise DataError(f"{self.root / 'meta/info.json'}: fps is {info['fps']!r}, expected a positive number")
 
         self._load_frames()
         self._load_episodes()
         self.tasks = self._load_tasks()
         stats_path = self.root / "meta" / "stats.json"
         self.stats = from_json(json.loads(stats_path.read_text())) if stats_path.is_file() else {}
-        cache = self._cache_folder(cache_dir) if self.video_keys else None
-        self._images = {camera: self._video_cache(key, cache / f"{camera}.u8")
-                        for key, camera in zip(self.video_keys, self.cameras)}
+        cache = self._cache_folder(cache_dir) if self.cameras else None
+        self._images = {camera: self._frame_cache(key, camera, cache / f"{camera}.u8")
+                        for key, camera in zip(self.camera_keys, self.cameras)}
 
     # -- loading -------------------------------------------------------------------------------
+    def _read_features(self, features: dict) -> None:
+        """Which features arpctl uses: action, observation.state (optional), cameras (video or image)."""
+        where = self.root / "meta/info.json"
+        if not isinstance(features, dict):
+            raise DataError(f"{where}: 'features' is not a table of features")
+        for key, feature in features.items():
+            if not isinstance(feature, dict) or not isinstance(feature.get("shape"), list):
+                raise DataError(f"{where}: feature '{key}' has no shape")
+        if ACTION not in features:
+            raise DataError(f"{where}: no '{ACTION}' feature (the dataset has: {', '.join(features)}); "
+                            f"arpctl learns actions")
+        self.action_dim = _vector_dim(features, ACTION, where)
+        self.state_dim = _vector_dim(features, STATE, where) if STATE in features else 0
+        if STATE not in features:
+            log.info("%s: no '%s' feature: the policy sees images only", self.root, STATE)
+        self.video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+        self.image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
+        self.camera_keys = [k for k in features if k in self.video_keys or k in self.image_keys]
+        self.cameras = [k[len(IMAGE_PREFIX):] if k.startswith(IMAGE_PREFIX) else k for k in self.camera_keys]
+        self.image_shapes = {camera: _image_hw(features[key], key, where)
+                             for key, camera in zip(self.camera_keys, self.cameras)}
+        # one (h, w) where the cameras share it; else the first camera's (see image_shapes)
+        self.image_shape = next(iter(self.image_shapes.values()), (0, 0))
+        used = {ACTION, STATE, *self.camera_keys, *LEROBOT_COLUMNS}
+        unused = [k for k in features if k not in used]
+        if unused:
+            log.info("%s: ignoring feature(s) arpctl does not use: %s", self.root, ", ".join(unused))
+
     def _load_frames(self) -> None:
         paths = sorted((self.root / "data").glob("*/*.parquet"))
         if not paths:
             raise DataError(f"{self.root}: no data/chunk-*/file-*.parquet files")
-        needed = [ACTION, STATE, "episode_index", "index", "task_index"]
+        needed = [ACTION, "episode_index", "index", "task_index"] + ([STATE] if self.state_dim else [])
         actions, states, episode, index, task = [], [], [], [], []
+        self._data_paths = paths
         for path in paths:
-            table = _read_parquet(path, needed)
+            table = _read_parquet(path, needed, columns_only=needed)
             actions.append(_vectors(table, ACTION, self.action_dim, path))
-            states.append(_vectors(table, STATE, self.state_dim, path))
+            states.append(_vectors(table, STATE, self.state_dim, path) if self.state_dim
+                          else np.zeros((table.num_rows, 0), np.float32))
             episode.append(table.column("episode_index").to_numpy().astype(np.int64))
             index.append(table.column("index").to_numpy().astype(np.int64))
             task.append(table.column("task_index").to_numpy().astype(np.int64))
@@ -172,7 +248,7 @@ class ChunkDataset:
     def _cache_key(self) -> str:
         h = hashlib.sha256((self.root / "meta" / "info.json").read_bytes())
         for path in sorted(self.root.glob("meta/episodes/*/*.parquet")) + \
-                sorted(self.root.glob("videos/**/*.mp4")):
+                sorted(self.root.glob("data/*/*.parquet")) + sorted(self.root.glob("videos/**/*.mp4")):
             st = path.stat()
             h.update(f"{path.relative_to(self.root)}:{st.st_size}:{st.st_mtime_ns}".encode())
         return h.hexdigest()[:16]
@@ -191,16 +267,18 @@ class ChunkDataset:
                 return folder
         raise DataError(f"{candidates[-1]}: cannot create a video cache folder there")
 
-    def _video_cache(self, key: str, path: Path) -> np.ndarray:
+    def _frame_cache(self, key: str, camera: str, path: Path) -> np.ndarray:
         """The camera's frames as a read-only (frames, h, w, 3) memmap, decoding on first use."""
-        h, w = self.info["features"][key]["shape"][:2]
-        shape = (len(self.actions), int(h), int(w), 3)
+        shape = (len(self.actions), *self.image_shapes[camera], 3)
         if path.is_file() and path.stat().st_size == int(np.prod(shape)):
             return np.memmap(path, dtype=np.uint8, mode="r", shape=shape)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         cache = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
         try:
-            self._decode_camera(key, cache)
+            if key in self.video_keys:
+                self._decode_camera(key, cache)
+            else:
+                self._decode_images(key, cache)
             cache.flush()
             del cache
             os.replace(tmp, path)
@@ -208,6 +286,18 @@ class ChunkDataset:
             if tmp.exists():
                 tmp.unlink()
         return np.memmap(path, dtype=np.uint8, mode="r", shape=shape)
+
+    def _decode_images(self, key: str, cache: np.ndarray) -> None:
+        """An image feature: PNG/JPEG bytes (or a file path) per row of the data files."""
+        row = 0
+        for path in self._data_paths:
+            table = _read_parquet(path, [key, "index"], columns_only=[key, "index"])
+            index = table.column("index").to_numpy().astype(np.int64)
+            for i, cell in zip(index, table.column(key).to_pylist()):
+                cache[i] = _image_of(cell, self.root, f"{path}: {key} at index {i}", cache.shape[1:])
+                row += 1
+        if row != len(cache):
+            raise DataError(f"{self.root / 'data'}: {key} has {row} images for {len(cache)} frames")
 
     def _decode_camera(self, key: str, cache: np.ndarray) -> None:
         """Decode each of `key`'s video files once, putting frames at their dataset rows."""

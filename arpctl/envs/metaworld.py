@@ -209,7 +209,17 @@ class MetaWorldEnv:
 
 
 def metaworld_env_factory(meta):
-    """`task -> MetaWorldEnv` rendering what a dataset recorded (DatasetMeta): its camera, its image size."""
+    """`task -> MetaWorldEnv` rendering what a dataset recorded (DatasetMeta): its cameras, its image size.
+
+    Meta-World renders every camera at one square size; a dataset whose cameras differ (or are not
+    square) cannot be rendered as recorded, and is refused before any episode.
+    """
+    shapes = {camera: tuple(meta.image_shapes[camera]) for camera in meta.cameras}
+    if len(set(shapes.values())) > 1 or any(h != w for h, w in shapes.values()):
+        sizes = ", ".join(f"{c} {h}x{w}" for c, (h, w) in shapes.items())
+        raise UsageError(f"Meta-World renders every camera at one square size; the run's cameras are {sizes}")
+    size = next(iter(shapes.values()))[0]
+
     def make(task: str):
-        return MetaWorldEnv(task, camera=meta.cameras[0], image_size=meta.image_shape[0])
+        return MetaWorldEnv(task, camera=list(meta.cameras), image_size=size)
     return make

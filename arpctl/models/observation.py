@@ -5,11 +5,15 @@ n_ctx = history * (len(cameras) + (state_dim > 0)). Each token gets a learned ty
 (which camera, or proprio) and a learned frame embedding. `visual`, the embedding alignment uses,
 is the current (last) frame's CNN output averaged over cameras: (B, vision_cfg.visual_dim), or
 (B, 0) when there is no camera.
+
+Cameras may differ in size (a wrist camera beside a scene camera): each is fed at its own size.
+The CNN ends in pooling, so one shared CNN serves every size.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping, Sequence, Union
 
 import torch
 import torch.nn as nn
@@ -25,23 +29,31 @@ class ObsFeatures:
     visual: torch.Tensor     # (B, visual_dim), current frame
 
 
+ImageSizes = Union[tuple[int, int], Mapping[str, Sequence[int]]]
+
+
 class ObservationEncoder(nn.Module):
-    def __init__(self, cameras: list[str], image_size: tuple[int, int], state_dim: int, history: int,
+    """`image_size`: one (height, width) for every camera, or {camera: (height, width)}."""
+
+    def __init__(self, cameras: list[str], image_size: ImageSizes, state_dim: int, history: int,
                  cfg: VisionConfig, dim: int | None = None):
         super().__init__()
         if not cameras and state_dim <= 0:
             raise UsageError("observation encoder: no camera and no state, nothing to encode")
         if history < 1:
             raise UsageError(f"--history: expected >= 1, got {history}")
-        self.cameras, self.image_size = list(cameras), tuple(image_size)
+        self.cameras = list(cameras)
+        self.image_sizes = self._sizes(self.cameras, image_size)
         self.state_dim, self.history = state_dim, history
         self.dim = dim or cfg.visual_dim
         self.visual_dim = cfg.visual_dim if self.cameras else 0
         if cfg.shared_cameras:
-            shared = VisionEncoder(cfg, self.image_size) if self.cameras else None
+            sizes = set(self.image_sizes.values())
+            # one size: the shared CNN checks it; several: each camera is checked here instead
+            shared = VisionEncoder(cfg, next(iter(sizes)) if len(sizes) == 1 else None) if self.cameras else None
             self.vision = nn.ModuleDict({"shared": shared}) if shared is not None else nn.ModuleDict()
         else:
-            self.vision = nn.ModuleDict({self._key(c): VisionEncoder(cfg, self.image_size) for c in self.cameras})
+            self.vision = nn.ModuleDict({self._key(c): VisionEncoder(cfg, self.image_sizes[c]) for c in self.cameras})
         self.image_proj = nn.Linear(cfg.visual_dim, self.dim) if self.cameras else None
         self.proprio = (nn.Sequential(nn.Linear(state_dim, cfg.state_dim_hidden), nn.Mish(),
                                       nn.Linear(cfg.state_dim_hidden, self.dim)) if state_dim > 0 else None)
@@ -49,6 +61,20 @@ class ObservationEncoder(nn.Module):
         self.n_ctx = history * self.tokens_per_frame
         self.type_embed = nn.Parameter(torch.randn(self.tokens_per_frame, self.dim) * 0.02)
         self.frame_embed = nn.Parameter(torch.randn(history, 1, self.dim) * 0.02)
+
+    @staticmethod
+    def _sizes(cameras: list[str], image_size: ImageSizes) -> dict[str, tuple[int, int]]:
+        if not isinstance(image_size, Mapping):
+            return {c: (int(image_size[0]), int(image_size[1])) for c in cameras}
+        missing = [c for c in cameras if c not in image_size]
+        if missing:
+            raise UsageError(f"observation encoder: no image size for camera(s) {', '.join(missing)}")
+        return {c: (int(image_size[c][0]), int(image_size[c][1])) for c in cameras}
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """The first camera's (height, width); see image_sizes for each camera's."""
+        return next(iter(self.image_sizes.values()), (0, 0))
 
     @staticmethod
     def _key(camera: str) -> str:
@@ -89,7 +115,7 @@ class ObservationEncoder(nn.Module):
         if camera not in images:
             raise UsageError(f"images: missing camera {camera!r} (have {sorted(images)})")
         frames = images[camera]
-        expected = (batch, self.history, *self.image_size, 3)
+        expected = (batch, self.history, *self.image_sizes[camera], 3)
         if tuple(frames.shape) != expected or frames.dtype != torch.uint8:
             raise UsageError(f"images[{camera!r}]: expected uint8 {expected}, got {frames.dtype} {tuple(frames.shape)}")
         return frames

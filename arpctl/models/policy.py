@@ -59,7 +59,7 @@ def to_tensors(batch: dict) -> dict:
 
 
 def observation_encoder(cfg: RunConfig, meta: DatasetMeta) -> ObservationEncoder:
-    return ObservationEncoder(meta.cameras, tuple(meta.image_shape), meta.state_dim, cfg.train.history,
+    return ObservationEncoder(meta.cameras, meta.image_shapes, meta.state_dim, cfg.train.history,
                               cfg.vision, cfg.prior.dim)
 
 
@@ -155,8 +155,8 @@ class ARPPolicy(nn.Module):
 
     def _dummy_batch(self, b: int) -> dict:
         h = self.cfg.train.history
-        height, width = self.meta.image_shape if self.meta.cameras else (0, 0)
-        return {"images": {c: torch.zeros(b, h, height, width, 3, dtype=torch.uint8) for c in self.meta.cameras},
+        shapes = self.meta.image_shapes
+        return {"images": {c: torch.zeros(b, h, *shapes[c], 3, dtype=torch.uint8) for c in self.meta.cameras},
                 "states": torch.zeros(b, h, self.meta.state_dim),
                 "task_index": torch.zeros(b, dtype=torch.long)}
 

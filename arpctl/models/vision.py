@@ -25,31 +25,38 @@ class ImageAugmentation(nn.Module):
     """Random shift (replicate-pad + random crop, DrQ) and brightness/contrast jitter, per image.
 
     Active only in training mode; draws from torch's global RNG, so a seed makes it repeatable.
-    `shift_pixels` is given for 128-pixel images and scaled to the actual size.
+    `shift_pixels` is given for 128-pixel images and scaled to each input's size (cameras of
+    different sizes can share one encoder); `pad` is the shift for `image_size`.
     """
 
-    def __init__(self, image_size: tuple[int, int], shift_pixels: int, color_jitter: float):
+    def __init__(self, image_size: tuple[int, int] | None, shift_pixels: int, color_jitter: float):
         super().__init__()
-        self.pad = round(shift_pixels * min(image_size) / 128) if shift_pixels > 0 else 0
-        if shift_pixels > 0:
-            self.pad = max(self.pad, 1)
+        self.shift_pixels = shift_pixels
+        self.pad = self.pad_for(image_size) if image_size else None
         self.color_jitter = color_jitter
+
+    def pad_for(self, size: tuple[int, int]) -> int:
+        if self.shift_pixels <= 0:
+            return 0
+        return max(round(self.shift_pixels * min(size) / 128), 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """float (B, 3, H, W) in [0, 1] -> same shape."""
         if not self.training:
             return x
-        if self.pad:
-            x = self._shift(x)
+        pad = self.pad_for(tuple(x.shape[2:]))
+        if pad:
+            x = self._shift(x, pad)
         if self.color_jitter > 0:
             x = self._jitter(x)
         return x
 
-    def _shift(self, x: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def _shift(x: torch.Tensor, pad: int) -> torch.Tensor:
         b, _, h, w = x.shape
-        padded = F.pad(x, (self.pad,) * 4, mode="replicate")
-        dy = torch.randint(0, 2 * self.pad + 1, (b, 1, 1), device=x.device)
-        dx = torch.randint(0, 2 * self.pad + 1, (b, 1, 1), device=x.device)
+        padded = F.pad(x, (pad,) * 4, mode="replicate")
+        dy = torch.randint(0, 2 * pad + 1, (b, 1, 1), device=x.device)
+        dx = torch.randint(0, 2 * pad + 1, (b, 1, 1), device=x.device)
         rows = torch.arange(h, device=x.device)[None, :, None] + dy
         cols = torch.arange(w, device=x.device)[None, None, :] + dx
         batch = torch.arange(b, device=x.device)[:, None, None]
@@ -98,13 +105,18 @@ class SpatialSoftmax(nn.Module):
 
 
 class VisionEncoder(nn.Module):
-    """uint8 (B, H, W, 3) -> (B, cfg.visual_dim). Augments only in training mode."""
+    """uint8 (B, H, W, 3) -> (B, cfg.visual_dim). Augments only in training mode.
 
-    def __init__(self, cfg: VisionConfig, image_size: tuple[int, int]):
+    The CNN ends in pooling (keypoints + global average), so its output does not depend on the
+    input size: `image_size=None` accepts any size (one encoder shared by cameras of different
+    sizes); a size makes it check its inputs.
+    """
+
+    def __init__(self, cfg: VisionConfig, image_size: tuple[int, int] | None):
         super().__init__()
         if not cfg.channels:
             raise UsageError("vision.channels: expected at least one conv stage")
-        self.image_size = tuple(image_size)
+        self.image_size = tuple(image_size) if image_size else None
         self.visual_dim = cfg.visual_dim
         self.augment = ImageAugmentation(self.image_size, cfg.shift_pixels, cfg.color_jitter)
         chans = (3,) + tuple(cfg.channels)
@@ -115,7 +127,7 @@ class VisionEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = to_float_image(images)
-        if tuple(x.shape[2:]) != self.image_size:
+        if self.image_size is not None and tuple(x.shape[2:]) != self.image_size:
             raise UsageError(f"images: expected {self.image_size[0]}x{self.image_size[1]} pixels, "
                              f"got {x.shape[2]}x{x.shape[3]}")
         x = (self.augment(x) - 0.5) / 0.5

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +12,7 @@ from arpctl.util.errors import DataError
 
 TIME_BASES = ("log", "header")
 ON_STALE = ("drop", "end")
+ON_CORRUPT = ("stop", "skip")
 JOINT_FIELDS = ("position", "velocity", "effort")
 DEFAULT_RESIZE = (128, 128)
 
@@ -50,6 +52,7 @@ class Recipe:
     time_base: str = "log"
     max_age: float | None = None            # None: 2 / fps
     on_stale: str = "drop"
+    on_corrupt: str = "stop"                # a corrupt chunk or image: stop there, or skip its frames
     split_gap: float | None = None          # seconds of silence that start a new episode
     robot_type: str = "unknown"
     source: str = "<recipe>"                # the file it came from, for messages
@@ -112,8 +115,8 @@ class _Table:
 
     def positive(self, key: str, default: Any = ...) -> float | None:
         value = self.get(key, (int, float), default)
-        if value is not None and value <= 0:
-            raise DataError(f"{self._where(key)}: expected a positive number, got {value!r}")
+        if value is not None and not (math.isfinite(value) and value > 0):  # TOML has nan and inf
+            raise DataError(f"{self._where(key)}: expected a positive finite number, got {value!r}")
         return None if value is None else float(value)
 
     def strings(self, key: str, default: Any = ..., choices=None) -> tuple[str, ...] | None:
@@ -146,26 +149,28 @@ def _kind_name(kind) -> str:
 
 def parse_recipe(data: dict, source: str = "<recipe>", text: str = "") -> Recipe:
     root = _Table(data, source, "")
-    root.check_keys({"fps", "task", "time_base", "max_age", "on_stale", "split_gap", "robot_type",
+    root.check_keys({"fps", "task", "time_base", "max_age", "on_stale", "on_corrupt", "split_gap", "robot_type",
                      "cameras", "state", "action"})
     cameras_table = root.table("cameras")
     if not cameras_table.data:
         raise DataError(f"{source}: cameras: expected at least one [cameras.<name>] table")
     cameras = {name: _camera(name, cameras_table.table(name)) for name in cameras_table.data}
-    first = next(iter(cameras.values()))
-    for cam in cameras.values():
-        if cam.resize != first.resize:  # a dataset has one image shape (ChunkDataset.image_shape)
-            raise DataError(f"{source}: cameras.{cam.name}.resize: {list(cam.resize)} differs from "
-                            f"cameras.{first.name}'s {list(first.resize)}; all cameras need one size")
+    state, action = _state(root.table("state")), _action(root.table("action"))
+    for cam in cameras.values():  # a camera topic carries images, never joints or actions
+        for role, topic in (("state", state.topic), ("action", action.topic)):
+            if cam.topic == topic:
+                raise DataError(f"{source}: cameras.{cam.name}.topic: {topic!r} is also the {role} topic; "
+                                f"a camera needs an image topic of its own")
     return Recipe(
         fps=root.positive("fps"),
         task=root.get("task", str),
         cameras=cameras,
-        state=_state(root.table("state")),
-        action=_action(root.table("action")),
+        state=state,
+        action=action,
         time_base=root.get("time_base", str, "log", choices=TIME_BASES),
         max_age=root.positive("max_age", None),
         on_stale=root.get("on_stale", str, "drop", choices=ON_STALE),
+        on_corrupt=root.get("on_corrupt", str, "stop", choices=ON_CORRUPT),
         split_gap=root.positive("split_gap", None),
         robot_type=root.get("robot_type", str, "unknown"),
         source=source,
