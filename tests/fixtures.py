@@ -104,16 +104,36 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
               joint_hz: float = 200.0, action_hz: float = 200.0, action_type: str = "array",
               camera_latency: float = 0.0, gaps: tuple[tuple[float, float], ...] = (),
               camera_outage: tuple[float, float] | None = None, corrupt_frame: int | None = None,
-              extra_topic: bool = False) -> Path:
-    """A rosbag2 folder (metadata.yaml + .mcap) with cameras, /joint_states and /action.
+              flipped_frame: int | None = None, action_until: float | None = None,
+              extra_topic: bool = False, service_events: bool = False, storage: str = "mcap",
+              compression: str | None = None, split_at: float | None = None) -> Path:
+    """A rosbag2 folder (metadata.yaml + .mcap or .db3) with cameras, /joint_states and /action.
 
     image: "jpeg", "png", "rgb8", "bgr8" or "mono8". gaps: [a, b) seconds with no message at all;
     camera_outage: [a, b) seconds with no camera frame. camera_latency: header stamps are that
     much older than the log time. rosbags closes an MCAP chunk every ~1 MiB: raw frames of
     120x160 give a bag of several chunks in a second or two.
+    corrupt_frame: that frame's payload is not an image at all; flipped_frame: 32 bytes in the
+    middle of that JPEG are inverted. action_until: /action stops then. service_events: a
+    service's request/response events recorded as rosbag2 (Jazzy) records them. storage: "mcap"
+    or "sqlite3"; compression: None, "storage" (zstd MCAP chunks), "file" or "message" (zstd).
+    split_at: the bag is split into two files at that second, as `ros2 bag record -b` does.
     """
+    events = _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints, joint_hz,
+                         action_hz, action_type, camera_latency, gaps, camera_outage, corrupt_frame,
+                         flipped_frame, action_until, extra_topic)
+    if split_at is None:
+        return _write_events(path, events, storage, compression, service_events)
+    parts = [_write_events(path.parent / f".{path.name}-part{i}", part, storage, compression, service_events)
+             for i, part in enumerate(([e for e in events if e[0] < at_ns(split_at)],
+                                       [e for e in events if e[0] >= at_ns(split_at)]))]
+    return _join_split(path, parts)
+
+
+def _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints, joint_hz, action_hz,
+                action_type, camera_latency, gaps, camera_outage, corrupt_frame, flipped_frame,
+                action_until, extra_topic) -> list:
     import cv2
-    from rosbags.rosbag2 import StoragePlugin, Writer
 
     ts = _typestore()
     T = ts.types
@@ -145,6 +165,11 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
                 data = buf.ravel()
                 if corrupt_frame == k:
                     data = np.frombuffer(b"this is not a jpeg at all", np.uint8)
+                if flipped_frame == k:  # in the middle of the entropy-coded scan, past the headers
+                    data = data.copy()
+                    scan = int(np.flatnonzero((data[:-1] == 0xFF) & (data[1:] == 0xDA))[0])
+                    middle = (scan + len(data)) // 2
+                    data[middle:middle + 32] ^= 0xFF
                 msg = Compressed(header=stamp, format=image, data=data)
             else:
                 pixels = {"rgb8": rgb, "bgr8": rgb[:, :, ::-1], "mono8": rgb[:, :, :1]}[image]
@@ -164,7 +189,7 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
             effort=np.zeros(0))))
     for i in range(int(duration * action_hz) + 1):
         t = i / action_hz
-        if silent(t, gaps):
+        if silent(t, gaps) or (action_until is not None and t > action_until):
             continue
         t_ns = at_ns(t) + 1_000  # 1 us after the joints: a distinct time
         if action_type == "array":
@@ -177,14 +202,76 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
         events.append((START_NS, "/diagnostics", Array(layout=Layout(dim=[], data_offset=0),
                                                       data=np.zeros(1))))
     events.sort(key=lambda e: e[0])
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+    return events
+
+
+SERVICE_TOPIC = "/gripper/set_force/_service_event"
+SERVICE_TYPE = "example_interfaces/srv/AddTwoInts_Event"
+# rosbag2 (Jazzy) records a service event's definition as the .srv text, which rosbags cannot parse
+SERVICE_DEFINITION = "int64 a\nint64 b\n---\nint64 sum\n"
+
+
+def _write_events(path: Path, events: list, storage: str, compression: str | None,
+                  service_events: bool) -> Path:
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    ts = _typestore()
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin[storage.upper()])
+    if compression:
+        writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with writer:
         conns = {}
         for _, topic, msg in events:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, msg.__msgtype__, typestore=ts)
         for t_ns, topic, msg in events:
             writer.write(conns[topic], t_ns, ts.serialize_cdr(msg, msg.__msgtype__))
+        if service_events:
+            conn = writer.add_connection(SERVICE_TOPIC, SERVICE_TYPE, msgdef=SERVICE_DEFINITION,
+                                         rihs01="RIHS01_" + "5" * 64)
+            for i in range(3):  # opaque to arpctl: it never reads them
+                writer.write(conn, START_NS + i * 100_000_000, bytes(48))
     return path
+
+
+def _join_split(path: Path, parts: list[Path]) -> Path:
+    """Two bags -> one split bag: <name>_0, <name>_1 files and one metadata.yaml listing both."""
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    path.mkdir(parents=True)
+    metas, files = [], []
+    for i, part in enumerate(parts):
+        meta = yaml.load((part / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        (name,) = meta["relative_file_paths"]
+        target = f"{path.name}_{i}{name[len(part.name):]}"
+        (part / name).rename(path / target)
+        for f in meta.get("files", []):
+            f["path"] = target
+        metas.append(meta)
+        files.append(target)
+        for leftover in part.iterdir():
+            leftover.unlink()
+        part.rmdir()
+    joined = metas[0]
+    joined["relative_file_paths"] = files
+    joined["files"] = [f for m in metas for f in m.get("files", [])]
+    joined["message_count"] = sum(m["message_count"] for m in metas)
+    end = max(m["starting_time"]["nanoseconds_since_epoch"] + m["duration"]["nanoseconds"] for m in metas)
+    joined["duration"]["nanoseconds"] = end - joined["starting_time"]["nanoseconds_since_epoch"]
+    counts: dict[str, int] = {}
+    for m in metas:
+        for t in m["topics_with_message_count"]:
+            counts[t["topic_metadata"]["name"]] = counts.get(t["topic_metadata"]["name"], 0) + t["message_count"]
+    for t in joined["topics_with_message_count"]:
+        t["message_count"] = counts[t["topic_metadata"]["name"]]
+    with open(path / "metadata.yaml", "w") as f:
+        yaml.dump({"rosbag2_bagfile_information": joined}, f)
+    return path
+
+
+def bag_files(bag: Path) -> list[Path]:
+    return sorted(p for p in bag.iterdir() if p.name != "metadata.yaml")
 
 
 def mcap_file(bag: Path) -> Path:

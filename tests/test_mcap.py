@@ -175,9 +175,9 @@ def test_find_bags_errors(tmp_path):
         find_bags([tmp_path / "empty"])
     with pytest.raises(DataError, match="nothere: not found"):
         find_bags([tmp_path / "nothere"])
-    (tmp_path / "x.db3").write_text("")
-    with pytest.raises(DataError, match="expected a .mcap file"):
-        find_bags([tmp_path / "x.db3"])
+    (tmp_path / "x.bag").write_text("")
+    with pytest.raises(DataError, match=r"expected a .mcap or .db3 file"):
+        find_bags([tmp_path / "x.bag"])
 
 
 # -- errors --------------------------------------------------------------------------------------
@@ -209,8 +209,8 @@ def test_missing_topic_lists_what_the_bag_has(tmp_path):
 def test_wrong_topic_type(tmp_path):
     bag = write_bag(tmp_path / "bag")
     recipe = write_recipe(tmp_path / "r.toml")
-    recipe.write_text(recipe.read_text().replace('topic = "/joint_states"', 'topic = "/cam/front"'))
-    with pytest.raises(DataError, match="'/cam/front' is sensor_msgs/msg/CompressedImage, expected sensor_msgs/msg/JointState"):
+    recipe.write_text(recipe.read_text().replace('topic = "/joint_states"', 'topic = "/action"'))
+    with pytest.raises(DataError, match="'/action' is std_msgs/msg/Float64MultiArray, expected sensor_msgs/msg/JointState"):
         convert(bag, recipe)
 
 
@@ -227,7 +227,7 @@ def test_truncated_bag_needs_salvage(tmp_path):
     assert len(ends) >= 3
     cut = truncate(mcap_file(bag), 0.6)
     recipe = write_recipe(tmp_path / "r.toml")
-    with pytest.raises(DataError, match=r"cannot read the bag .*--salvage"):
+    with pytest.raises(DataError, match=r"bag.mcap: cut off \(no summary at its end.*\); --salvage converts"):
         convert(bag, recipe)
     (ep,), source = convert(bag, recipe, salvage=True)
     (report,) = source.salvage_reports

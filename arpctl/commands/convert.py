@@ -3,7 +3,8 @@
   arpctl convert libero FILE.hdf5... --out D        LIBERO demos (one file per task, multi-task)
   arpctl convert mcap BAG... --recipe R.toml --out D ROS 2 bags resampled to the recipe's fps
 
-A BAG is a rosbag2 folder, a bare .mcap file, or a folder of such bags (one episode each).
+A BAG is a rosbag2 folder (MCAP or SQLite3, split or not, zstd or not), a bare .mcap or .db3
+file, or a folder of such bags (one episode each).
 The dataset appears at --out only once complete; an existing one is replaced only with --force.
 """
 
@@ -28,14 +29,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                         "instruction; 20 fps; cameras image and wrist_image.")
     libero.add_argument("files", nargs="+", type=Path, metavar="FILE.hdf5",
                         help="LIBERO files (<SCENE>_<instruction>_demo.hdf5)")
-    mcap = sub.add_parser("mcap", help="ROS 2 bags (rosbag2 folder or .mcap) with a TOML recipe",
+    mcap = sub.add_parser("mcap", help="ROS 2 bags (rosbag2 folder, .mcap or .db3) with a TOML recipe",
                           description="Topics are resampled to the recipe's fps: each frame takes the "
                                       "latest message at or before its tick (see datasets/*.toml).")
     mcap.add_argument("bags", nargs="+", type=Path, metavar="BAG",
                       help="rosbag2 folder, .mcap file, or a folder of them")
     mcap.add_argument("--recipe", type=Path, required=True, help="TOML recipe (see datasets/)")
     mcap.add_argument("--salvage", action="store_true",
-                      help="convert what precedes the damage in a truncated bag")
+                      help="convert what precedes the damage in a cut-off bag (MCAP or SQLite3), "
+                           "or in a split bag missing a file")
     for p in (libero, mcap):
         p.add_argument("--out", type=Path, required=True, help="dataset folder to write")
         p.add_argument("--force", action="store_true", help="replace an existing --out")
@@ -59,10 +61,36 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {summary['episodes']} episodes, {summary['frames']} frames "
               f"({summary['fps']:g} fps) to {summary['out']}")
-        stale = sum(b["stale_ticks_dropped"] + b["ticks_discarded"] for b in summary.get("bags", []))
-        if stale:
-            print(f"{stale} ticks had no fresh message on some topic and were left out (see --json)")
+        for line in _losses(summary.get("bags", [])):
+            print(line)
     return 0
+
+
+def _losses(bags: list[dict]) -> list[str]:
+    """One line per kind of loss in the bags' stats (the details are in --json)."""
+    lines = []
+    stale = sum(b["stale_ticks_dropped"] + b["ticks_discarded"] for b in bags)
+    if stale:
+        lines.append(f"{stale} ticks had no fresh message on some topic and were left out (see --json)")
+    for b in bags:
+        for kind, verb in (("started_late", "started"), ("ended_early", "ended")):
+            for stream, loss in b[kind].items():
+                when = "after" if kind == "started_late" else "before"
+                lines.append(f"{b['bag']}: {loss['topic']} ({stream}) {verb} {loss['seconds']:.2f} s {when} "
+                             f"the other topics: {loss['frames_lost']} frames lost")
+        if b["damage"]:
+            lines.append(f"{b['bag']}: {len(b['damage'])} damaged span(s) skipped "
+                         f"({b['damage'][0]['error']}): {b['ticks_dropped_damage']} frames dropped")
+        if b["corrupt_images"]:
+            lines.append(f"{b['bag']}: {b['corrupt_images']} corrupt image(s) skipped: "
+                         f"{b['frames_dropped_corrupt']} frames dropped")
+        if b["corrupt_messages"]:
+            lines.append(f"{b['bag']}: {b['corrupt_messages']} state/action message(s) that do not "
+                         f"deserialize were skipped")
+        if b["service_event_topics_skipped"]:
+            lines.append(f"{b['bag']}: skipped {len(b['service_event_topics_skipped'])} service-event "
+                         f"topic(s): {', '.join(b['service_event_topics_skipped'])}")
+    return lines
 
 
 def _with_progress(episodes: Iterable, total: int | None, unit: str) -> Iterator:

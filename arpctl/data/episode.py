@@ -22,6 +22,9 @@ class Episode:
     action_names: list[str] | None = None
     state_names: list[str] | None = None
     source: str = ""                         # e.g. the file it came from, for provenance
+    # True: the next Episode a source yields continues this one (a long recording comes in parts,
+    # so no source holds an hour of frames at once); the writer joins the parts into one episode
+    continued: bool = False
 
     def __post_init__(self) -> None:
         self.actions = np.asarray(self.actions, dtype=np.float32)

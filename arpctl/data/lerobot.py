@@ -1,8 +1,10 @@
 """Write episodes as a LeRobotDataset v3.0 folder (the layout lerobot 0.4.x reads).
 
-All episodes go, in order, into one data parquet file and one mp4 per camera; each episode's
-rows are `dataset_from_index..dataset_to_index` and its video span `from_timestamp..to_timestamp`.
-Episodes are consumed one at a time: only the low-dimensional columns are kept in memory.
+Episodes go, in order, into data parquet files and one mp4 per camera, each file taking episodes
+until it reaches the layout's `*_size_in_mb` (then the next file starts, as lerobot does); each
+episode's rows are `dataset_from_index..dataset_to_index` and its video span, within its file,
+`from_timestamp..to_timestamp`. Episodes (or their parts) are consumed one at a time: only the
+low-dimensional columns are kept in memory.
 """
 
 from __future__ import annotations
@@ -43,15 +45,20 @@ DEFAULT_FEATURES = {
 
 
 def write_dataset(episodes: Iterable[Episode], out: str | os.PathLike, *, fps: float,
-                  robot_type: str, provenance: dict, force: bool = False) -> dict:
+                  robot_type: str, provenance: dict, force: bool = False,
+                  data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
+                  video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB) -> dict:
     """Stream `episodes` into a v3.0 dataset at `out`; nothing appears at `out` unless complete.
 
-    Returns a summary: out, episodes, frames, tasks, cameras, fps, bytes.
+    Episodes may come in parts (`Episode.continued`). As lerobot does, a data or video file takes
+    episodes until it reaches its `*_size_in_mb`; the next episode starts the next file (an
+    episode never spans two files).
+    Returns a summary: out, episodes, frames, tasks, cameras, fps, bytes, files.
     Raises DataError naming the episode and field on NaN/inf or inconsistent shapes.
     """
     out = Path(out)
     with atomic_dir(out, force=force) as tmp:
-        writer = _Writer(tmp, fps, robot_type)
+        writer = _Writer(tmp, fps, robot_type, data_files_size_in_mb, video_files_size_in_mb)
         try:
             for episode in episodes:
                 writer.add(episode)
@@ -66,10 +73,47 @@ def _names(names: list[str] | None, dim: int, prefix: str) -> list[str]:
     return list(names) if names and len(names) == dim else [f"{prefix}_{i}" for i in range(dim)]
 
 
+def _next_file(chunk: int, file: int) -> tuple[int, int]:
+    """The (chunk, file) after this one: CHUNKS_SIZE files per chunk folder, as lerobot numbers them."""
+    return (chunk + 1, 0) if file + 1 >= CHUNKS_SIZE else (chunk, file + 1)
+
+
+def _arrow_columns(columns: dict[str, np.ndarray]) -> dict:
+    import pyarrow as pa
+
+    arrays = {}
+    for key, values in columns.items():
+        if values.ndim == 2 and values.shape[1] == 0:  # e.g. a recording with no proprioception
+            arrays[key] = pa.array([[]] * len(values), type=pa.list_(pa.float32()))
+        elif values.ndim == 2:
+            flat = pa.array(values.astype(np.float32).reshape(-1))
+            arrays[key] = pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
+        else:
+            arrays[key] = pa.array(values)
+    return arrays
+
+
+class _OpenEpisode:
+    """An episode whose parts are still coming: its low-dim parts and per-camera image stats."""
+
+    def __init__(self, index: int, ep: Episode, label: str, cameras: list[str]):
+        self.index, self.task, self.label, self.source = index, ep.task, label, ep.source
+        self.actions: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []
+        self.image_stats = {key: ImageStats() for key in cameras}
+        self.row: dict = {}
+        self.length = 0
+
+
 class _Writer:
-    def __init__(self, root: Path, fps: float, robot_type: str):
+    def __init__(self, root: Path, fps: float, robot_type: str, data_mb: float, video_mb: float):
+        if not (data_mb > 0 and video_mb > 0):
+            raise DataError(f"file size limits must be positive, got data {data_mb} MB, video {video_mb} MB")
         self.root, self.fps, self.robot_type = root, float(fps), robot_type
+        self.data_mb, self.video_mb = float(data_mb), float(video_mb)
         self.videos: dict[str, VideoWriter] = {}
+        self.video_file: dict[str, tuple[int, int]] = {}
+        self.video_info: dict[str, dict] = {}
         self.image_stats: dict[str, ImageStats] = {}
         self.features: dict[str, dict] | None = None
         self.tasks: dict[str, int] = {}
@@ -78,60 +122,107 @@ class _Writer:
         self.episode_rows: list[dict] = []
         self.frames = 0
         self.sources: list[str] = []
+        self.data_writer = None
+        self.data_file = (0, 0)
+        self.data_bytes = 0
+        self.open: _OpenEpisode | None = None
         self.videos_closed = False
 
     # -- per episode ---------------------------------------------------------------------------
     def add(self, ep: Episode) -> None:
-        index = len(self.episode_rows)
-        label = f"episode {index}" + (f" ({ep.source})" if ep.source else "")
-        self._check(ep, label)
-        if self.features is None:
-            self._start(ep)
+        if self.open is None:
+            index = len(self.episode_rows)
+            label = f"episode {index}" + (f" ({ep.source})" if ep.source else "")
+            self._check(ep, label)
+            if self.features is None:
+                self._start(ep)
+            self._begin(index, ep, label)
+        else:
+            self._check(ep, self.open.label)
+            if ep.task != self.open.task:
+                raise DataError(f"{self.open.label}: a part has task {ep.task!r}, the episode {self.open.task!r}")
+        current = self.open
+        for camera, frames in ep.images.items():
+            key = IMAGE_PREFIX + camera
+            self.videos[key].write(frames)
+            current.image_stats[key].update(frames)
+        current.actions.append(ep.actions)
+        current.states.append(ep.states)
+        current.length += ep.length
+        if not ep.continued:
+            self._end()
+
+    def _begin(self, index: int, ep: Episode, label: str) -> None:
+        """Open the episode; start new data/video files first where the current ones are full."""
+        if self.data_bytes >= self.data_mb * 1e6:
+            self._close_data_file()
+            self.data_file = _next_file(*self.data_file)
+        row = {}
+        for key, video in self.videos.items():
+            if video.frames and video.path.stat().st_size >= self.video_mb * 1e6:
+                self.video_info[key] = video.close()
+                self.video_file[key] = _next_file(*self.video_file[key])
+                self.videos[key] = self._video(key, video.width, video.height)
+            chunk, file = self.video_file[key]
+            row[f"videos/{key}/chunk_index"] = chunk
+            row[f"videos/{key}/file_index"] = file
+            row[f"videos/{key}/from_timestamp"] = self.videos[key].frames / self.fps
+        self.open = _OpenEpisode(index, ep, label, list(self.videos))
+        self.open.row = row
+
+    def _end(self) -> None:
+        import pyarrow as pa
+
+        ep, self.open = self.open, None
         T = ep.length
+        if T == 0:
+            raise DataError(f"{ep.label}: has no frames")
         task_index = self.tasks.setdefault(ep.task, len(self.tasks))
         frame_index = np.arange(T, dtype=np.int64)
         cols = {
-            ACTION: ep.actions,
-            STATE: ep.states,
+            ACTION: np.concatenate(ep.actions),
+            STATE: np.concatenate(ep.states),
             "timestamp": (frame_index / self.fps).astype(np.float32),
             "frame_index": frame_index,
-            "episode_index": np.full(T, index, dtype=np.int64),
+            "episode_index": np.full(T, ep.index, dtype=np.int64),
             "index": self.frames + frame_index,
             "task_index": np.full(T, task_index, dtype=np.int64),
         }
-        row = {
-            "episode_index": index,
-            "tasks": [ep.task],
-            "length": T,
-            "data/chunk_index": 0,
-            "data/file_index": 0,
-            "dataset_from_index": self.frames,
-            "dataset_to_index": self.frames + T,
-        }
-        for camera, frames in ep.images.items():
-            key = IMAGE_PREFIX + camera
-            row[f"videos/{key}/chunk_index"] = 0
-            row[f"videos/{key}/file_index"] = 0
-            row[f"videos/{key}/from_timestamp"] = self.frames / self.fps
-            row[f"videos/{key}/to_timestamp"] = (self.frames + T) / self.fps
-            self.videos[key].write(frames)
-            ep_image_stats = ImageStats()
-            ep_image_stats.update(frames)
-            self.image_stats[key].merge(ep_image_stats)
-            row.update(_flat_stats(key, ep_image_stats.result()))
+        row = {"episode_index": ep.index, "tasks": [ep.task], "length": T,
+               "data/chunk_index": self.data_file[0], "data/file_index": self.data_file[1],
+               "dataset_from_index": self.frames, "dataset_to_index": self.frames + T, **ep.row}
+        for key in self.videos:
+            row[f"videos/{key}/to_timestamp"] = self.videos[key].frames / self.fps
+            self.image_stats[key].merge(ep.image_stats[key])
+            row.update(_flat_stats(key, ep.image_stats[key].result()))
         for key, values in cols.items():
             self.columns[key].append(values)
             row.update(_flat_stats(key, vector_stats(values)))
         row["meta/episodes/chunk_index"] = 0
         row["meta/episodes/file_index"] = 0
+        table = pa.table(_arrow_columns(cols))
+        if self.data_writer is None:
+            import pyarrow.parquet as pq
+
+            path = self.root / DATA_PATH.format(chunk_index=self.data_file[0], file_index=self.data_file[1])
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.data_writer = pq.ParquetWriter(path, table.schema, compression="snappy")
+        self.data_writer.write_table(table)   # one row group per episode
+        self.data_bytes += table.nbytes
         self.episode_rows.append(row)
         self.frames += T
         if ep.source:
             self.sources.append(ep.source)
 
+    def _close_data_file(self) -> None:
+        if self.data_writer is not None:
+            self.data_writer.close()
+            self.data_writer = None
+        self.data_bytes = 0
+
     def _check(self, ep: Episode, label: str) -> None:
         T = ep.length
-        if T == 0:
+        if T == 0 and self.open is None:
             raise DataError(f"{label}: has no frames")
         if ep.states.shape[0] != T:
             raise DataError(f"{label}: observation.state has {ep.states.shape[0]} frames, "
@@ -165,6 +256,11 @@ class _Writer:
                 raise DataError(f"{label}: {IMAGE_PREFIX}{camera} frames are {shape}, earlier "
                                 f"episodes' {self.features[IMAGE_PREFIX + camera]['shape']}")
 
+    def _video(self, key: str, width: int, height: int) -> VideoWriter:
+        chunk, file = self.video_file[key]
+        path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+        return VideoWriter(path, self.fps, width=width, height=height)
+
     def _start(self, ep: Episode) -> None:
         self.features = {
             ACTION: {"dtype": "float32", "shape": [ep.actions.shape[1]],
@@ -177,8 +273,8 @@ class _Writer:
             h, w = frames.shape[1:3]
             self.features[key] = {"dtype": "video", "shape": [h, w, 3],
                                   "names": ["height", "width", "channels"], "info": None}
-            path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
-            self.videos[key] = VideoWriter(path, self.fps, width=w, height=h)
+            self.video_file[key] = (0, 0)
+            self.videos[key] = self._video(key, w, h)
             self.image_stats[key] = ImageStats()
         self.features.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
 
@@ -187,26 +283,17 @@ class _Writer:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
+        if self.open is not None:
+            raise DataError(f"{self.open.label}: its last part never came (the source stopped mid-episode)")
         if not self.episode_rows:
             raise DataError("no episodes to write")
+        self._close_data_file()
         for key, video in self.videos.items():
-            self.features[key]["info"] = video.close()
+            self.video_info[key] = video.close()
+            self.features[key]["info"] = self.video_info[key]
         self.videos_closed = True
 
         data = {k: np.concatenate(v) for k, v in self.columns.items()}
-        arrays = {}
-        for key, values in data.items():
-            if values.ndim == 2 and values.shape[1] == 0:  # e.g. a recording with no proprioception
-                arrays[key] = pa.array([[]] * len(values), type=pa.list_(pa.float32()))
-            elif values.ndim == 2:
-                flat = pa.array(values.astype(np.float32).reshape(-1))
-                arrays[key] = pa.FixedSizeListArray.from_arrays(flat, values.shape[1])
-            else:
-                arrays[key] = pa.array(values)
-        data_path = self.root / DATA_PATH.format(chunk_index=0, file_index=0)
-        data_path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.table(arrays), data_path, compression="snappy")
-
         episodes_path = self.root / EPISODES_PATH
         episodes_path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(self.episode_rows), episodes_path)
@@ -224,8 +311,8 @@ class _Writer:
             "total_frames": self.frames,
             "total_tasks": len(self.tasks),
             "chunks_size": CHUNKS_SIZE,
-            "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
-            "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
+            "data_files_size_in_mb": _mb(self.data_mb),
+            "video_files_size_in_mb": _mb(self.video_mb),
             "fps": int(self.fps) if self.fps.is_integer() else self.fps,
             "splits": {"train": f"0:{n}"},
             "data_path": DATA_PATH,
@@ -247,12 +334,24 @@ class _Writer:
             "cameras": [k[len(IMAGE_PREFIX):] for k in self.videos],
             "fps": info["fps"],
             "bytes": size,
+            "files": {"data": self.data_file[0] * CHUNKS_SIZE + self.data_file[1] + 1,
+                      "video": {k[len(IMAGE_PREFIX):]: c * CHUNKS_SIZE + f + 1
+                                for k, (c, f) in self.video_file.items()}},
         }
 
     def abort(self) -> None:
+        if self.data_writer is not None:
+            try:
+                self.data_writer.close()
+            except Exception:  # noqa: BLE001 - already failing; the folder is removed anyway
+                pass
         if not self.videos_closed:
             for video in self.videos.values():
                 video.abort()
+
+
+def _mb(value: float) -> int | float:
+    return int(value) if float(value).is_integer() else value
 
 
 def _flat_stats(key: str, stats: dict[str, np.ndarray]) -> dict:
