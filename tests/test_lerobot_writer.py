@@ -195,3 +195,46 @@ def test_no_cameras_and_no_state(tmp_path):
     b = ds.batch(np.array([4]))
     assert b["states"].shape == (1, 1, 0) and b["images"] == {} and ds.cameras == []
     np.testing.assert_array_equal(b["action_is_pad"], [[False, True]])
+
+
+def test_files_roll_over_at_the_size_limits(tmp_path):
+    """Tiny limits: every episode starts a new data file and new videos; the reader sees one dataset."""
+    from arpctl.data.reader import ChunkDataset
+
+    eps = [make_episode(n, "ab"[i % 2], seed=i, cameras=("corner2", "wrist")) for i, n in enumerate((6, 4, 5))]
+    one = write_dataset(eps, tmp_path / "one", fps=20, robot_type="sawyer", provenance={})
+    many = write_dataset(eps, tmp_path / "many", fps=20, robot_type="sawyer", provenance={},
+                         data_files_size_in_mb=1e-6, video_files_size_in_mb=1e-6)
+    assert one["files"] == {"data": 1, "video": {"corner2": 1, "wrist": 1}}
+    assert many["files"] == {"data": 3, "video": {"corner2": 3, "wrist": 3}}
+    root = tmp_path / "many"
+    assert sorted(p.name for p in (root / "data/chunk-000").iterdir()) == [
+        "file-000.parquet", "file-001.parquet", "file-002.parquet"]
+    rows = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [r["data/file_index"] for r in rows] == [0, 1, 2]
+    assert [r["videos/observation.images.wrist/file_index"] for r in rows] == [0, 1, 2]
+    assert [r["videos/observation.images.wrist/from_timestamp"] for r in rows] == [0.0, 0.0, 0.0]
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["data_files_size_in_mb"] == 1e-6 and info["total_frames"] == 15
+    a, b = (ChunkDataset(tmp_path / name, horizon=3, history=2) for name in ("one", "many"))
+    ids = np.arange(len(a))
+    for key in ("actions", "states", "task_index", "episode_index"):
+        np.testing.assert_array_equal(a.batch(ids)[key], b.batch(ids)[key])
+    for camera in ("corner2", "wrist"):   # each file is its own encode: both are the frames, up to the codec
+        source = np.concatenate([e.images[camera] for e in eps]).astype(int)
+        for ds in (a, b):
+            assert np.abs(ds.batch(ids)["images"][camera][:, -1].astype(int) - source).mean() < 8
+
+
+def test_episode_in_parts_is_one_episode(tmp_path):
+    whole = make_episode(9, seed=3)
+    parts = [Episode(actions=whole.actions[a:b], states=whole.states[a:b],
+                     images={c: v[a:b] for c, v in whole.images.items()}, task=whole.task,
+                     source=whole.source, continued=b < 9) for a, b in ((0, 4), (4, 8), (8, 9))]
+    write_dataset([whole], tmp_path / "whole", fps=20, robot_type="x", provenance={})
+    write_dataset(parts, tmp_path / "parts", fps=20, robot_type="x", provenance={})
+    for name in ("data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet", "meta/stats.json"):
+        assert (tmp_path / "whole" / name).read_bytes() == (tmp_path / "parts" / name).read_bytes()
+    with pytest.raises(DataError, match="its last part never came"):
+        write_dataset(parts[:2], tmp_path / "cut", fps=20, robot_type="x", provenance={})
+    assert not (tmp_path / "cut").exists()
