@@ -96,10 +96,13 @@ def _losses(bags: list[dict]) -> list[str]:
 def _with_progress(episodes: Iterable, total: int | None, unit: str) -> Iterator:
     from arpctl.util.progress import Progress
 
+    frames = 0
     with Progress(total, "convert", unit=unit) as bar:
         for episode in episodes:
             yield episode
-            bar.update(1, frames=episode.length)
+            frames += episode.length
+            # a long episode comes in parts: count it once, at its last part
+            bar.update(0 if episode.continued else 1, frames=frames)
 
 
 def _provenance(source: str, files: list[Path], **extra) -> dict:
@@ -131,7 +134,10 @@ def _mcap(args, write_dataset) -> dict:
     source = McapSource(bags, recipe, salvage=args.salvage)
     source.on_salvage = _print_salvage
     provenance = _provenance("mcap", bags, recipe_file=str(args.recipe), recipe=recipe.text)
-    summary = write_dataset(_with_progress(source, None, "episode"), args.out, fps=recipe.fps,
+    from arpctl.util.prefetch import prefetched
+
+    # the bag is read and its frames decoded while the writer encodes the previous part
+    summary = write_dataset(_with_progress(prefetched(source), None, "episode"), args.out, fps=recipe.fps,
                             robot_type=recipe.robot_type, provenance=provenance, force=args.force)
     return {"source": "mcap", **summary, "bags": source.stats,
             "salvaged": [asdict(r) for r in source.salvage_reports]}

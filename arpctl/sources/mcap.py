@@ -370,7 +370,7 @@ class McapSource:
         for lo, hi in split_points(times.values(), recipe.split_gap):
             res = resample(times, recipe.fps, self._max_ages(), recipe.on_stale, lo, hi)
             stale, discarded = stale + res.stale, discarded + res.discarded
-            _edge_losses(times, lo, hi, recipe.fps, topic_of, late, early)
+            _edge_losses(times, lo, hi, recipe.fps, topic_of, self._max_ages(), late, early)
             bad = damaged_ticks(res.ticks, {n: times[n][p] for n, p in res.picks.items()}, topic_of, damage)
             if bad.any():
                 damaged += int(bad.sum())
@@ -392,9 +392,10 @@ class McapSource:
 
 
 def _edge_losses(times: dict[str, np.ndarray], lo: int, hi: int, fps: float, topic_of: dict[str, str],
-                 late: dict, early: dict) -> None:
+                 max_age: dict[str, float], late: dict, early: dict) -> None:
     """The grid runs from the last stream's first message to the first stream's last one: count the
-    ticks a stream that starts late or ends early costs, against the span all streams cover together."""
+    ticks a stream that starts late or ends early costs, against the span all streams cover together.
+    A gap within the stream's max_age is its message rate, not a loss, and is not counted."""
     inside = {n: t[(t >= lo) & (t <= hi)] for n, t in times.items()}
     if any(t.size == 0 for t in inside.values()):
         return
@@ -409,7 +410,7 @@ def _edge_losses(times: dict[str, np.ndarray], lo: int, hi: int, fps: float, top
     for table, stream, gap, lost in (
             (late, max(first, key=first.get), t0 - lo_all, ticks(lo_all, t_end) - ticks(t0, t_end)),
             (early, min(last, key=last.get), hi_all - t_end, ticks(t0, hi_all) - ticks(t0, t_end))):
-        if lost > 0:
+        if lost > 0 and gap > max_age[stream] * 1e9:
             entry = table.setdefault(stream, {"topic": topic_of[stream], "seconds": 0.0, "frames_lost": 0})
             entry["seconds"] = round(entry["seconds"] + gap / 1e9, 6)
             entry["frames_lost"] += lost
