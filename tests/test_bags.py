@@ -15,7 +15,7 @@ import pytest
 
 from arpctl.cli import main
 from arpctl.data.reader import ChunkDataset
-from arpctl.sources import mcap, ros_messages
+from arpctl.sources import frame_decoding, ros_messages
 from arpctl.sources.mcap import McapSource, find_bags
 from arpctl.sources.recipe import load_recipe
 from arpctl.util.errors import DataError
@@ -233,7 +233,7 @@ def convert_to(tmp_path, name, bag, recipe, monkeypatch, jitter: bool, threads: 
         return decode(self, msg, t_ns)
 
     monkeypatch.setattr(ros_messages.Frame, "__call__", late)
-    monkeypatch.setattr(mcap, "DECODE_THREADS", threads)
+    monkeypatch.setattr(frame_decoding, "DECODE_THREADS", threads)
     out = tmp_path / name
     assert main(["convert", "mcap", str(bag), "--recipe", str(recipe), "--out", str(out)]) == 0
     monkeypatch.undo()
@@ -256,7 +256,7 @@ def test_same_bag_gives_byte_identical_data_and_the_same_frames(tmp_path, recipe
 def test_long_episodes_come_in_parts_and_give_the_same_dataset(tmp_path, recipe, monkeypatch):
     bag = write_bag(tmp_path / "bag", duration=2.0)
     whole = convert_to(tmp_path, "whole", bag, recipe, monkeypatch, False, 2)
-    monkeypatch.setattr(mcap, "PART_FRAMES", 3)
+    monkeypatch.setattr(frame_decoding, "PART_FRAMES", 3)
     parts = list(McapSource(find_bags([bag]), load_recipe(recipe)))
     assert [p.length for p in parts] == [3] * 6 + [2] and [p.continued for p in parts] == [True] * 6 + [False]
     main(["convert", "mcap", str(bag), "--recipe", str(recipe), "--out", str(tmp_path / "parts")])

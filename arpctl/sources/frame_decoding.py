@@ -8,6 +8,7 @@ pixels never depend on which thread finishes first (see ros_messages.Frame).
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -16,11 +17,15 @@ from typing import Iterator
 import numpy as np
 
 from arpctl.data.episode import Episode
-from arpctl.sources import mcap
 from arpctl.sources.recipe import Recipe
 from arpctl.sources.ros_messages import CorruptImage, Frame, stamp_ns
 from arpctl.sources.rosbag2 import Bag, CorruptMessage
 from arpctl.util.errors import DataError
+
+DECODE_THREADS = min(4, os.cpu_count() or 1)
+IN_FLIGHT = 64  # frames decoding at once: bounds the memory of messages held for the threads
+PART_FRAMES = 256  # frames per yielded part of an episode: bounds the memory of decoded frames
+SKIP_HINT = 'on_corrupt = "skip" in the recipe drops the frames it is in'
 
 
 def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, index, state_vec, action_vec,
@@ -28,8 +33,8 @@ def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, index, state_
     """Yield the planned episodes (in parts); count corrupt frames into `stat` as they are met."""
     cameras = list(recipe.cameras)
     frames = {name: Frame(bag, cam) for name, cam in recipe.cameras.items()}
-    parts = [(ep, a, min(a + mcap.PART_FRAMES, res.ticks.size))
-             for ep, (res, _) in enumerate(plans) for a in range(0, res.ticks.size, mcap.PART_FRAMES)]
+    parts = [(ep, a, min(a + PART_FRAMES, res.ticks.size))
+             for ep, (res, _) in enumerate(plans) for a in range(0, res.ticks.size, PART_FRAMES)]
     # Per camera: message ordinal -> [(part, rows in the part)]; and the last ordinal each part needs.
     wanted: dict[str, dict[int, list[tuple[int, np.ndarray]]]] = {name: {} for name in cameras}
     last_needed = []
@@ -57,7 +62,7 @@ def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, index, state_
 
     def corrupt(err: DataError, targets) -> None:
         if recipe.on_corrupt != "skip":
-            raise DataError(f"{err}; {mcap.SKIP_HINT}") from None
+            raise DataError(f"{err}; {SKIP_HINT}") from None
         stat["corrupt_images"] += 1
         for p, _, rows in targets:
             mask = bad.setdefault(p, np.zeros(parts[p][2] - parts[p][1], bool))
@@ -101,7 +106,7 @@ def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, index, state_
         cams_of.setdefault(cam.topic, []).append(name)
     seen = {topic: 0 for topic in cams_of}
     next_part = 0
-    with ThreadPoolExecutor(mcap.DECODE_THREADS) as pool:
+    with ThreadPoolExecutor(DECODE_THREADS) as pool:
         def ready(p: int) -> bool:
             return all(seen[recipe.cameras[n].topic] > last_needed[p][n] for n in cameras)
 
@@ -119,7 +124,7 @@ def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, index, state_
                 else:
                     for name, targets in uses:
                         pending.append((pool.submit(frames[name], msg, stamp_ns(msg) or log_ns), targets))
-                        settle(mcap.IN_FLIGHT)
+                        settle(IN_FLIGHT)
             while next_part < len(parts) and ready(next_part):
                 settle(0)
                 episode = part_episode(next_part)

@@ -13,9 +13,6 @@ early (and the frames that costs), service-event topics skipped.
 
 from __future__ import annotations
 
-import os
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -23,8 +20,9 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from arpctl.data.episode import Episode
+from arpctl.sources.frame_decoding import SKIP_HINT, decode_episodes
 from arpctl.sources.recipe import ActionSpec, Recipe
-from arpctl.sources.ros_messages import ArrayVector, CorruptImage, Frame, JointVector, stamp_ns
+from arpctl.sources.ros_messages import ArrayVector, JointVector, stamp_ns
 from arpctl.sources.rosbag2 import SALVAGE_HINT, Bag, BagError, CorruptMessage, Damage, is_service_event
 from arpctl.util.errors import DataError
 
@@ -34,10 +32,6 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 ARRAYS = ("std_msgs/msg/Float64MultiArray", "std_msgs/msg/Float32MultiArray")
 CAMERA_TYPES = (IMAGE, COMPRESSED_IMAGE)
 ACTION_TYPES = (*ARRAYS, JOINT_STATE)
-DECODE_THREADS = min(4, os.cpu_count() or 1)
-IN_FLIGHT = 64  # frames decoding at once: bounds the memory of messages held for the threads
-PART_FRAMES = 256  # frames per yielded part of an episode: bounds the memory of decoded frames
-SKIP_HINT = 'on_corrupt = "skip" in the recipe drops the frames it is in'
 BAG_SUFFIXES = (".mcap", ".db3")
 
 
@@ -237,8 +231,6 @@ class McapSource:
             stat.update({"corrupt_messages": corrupt,
                          "service_event_topics_skipped": reader.service_event_topics})
             self.stats.append(stat)
-            from arpctl.sources.frame_decoding import decode_episodes
-
             yield from decode_episodes(self.recipe, bag, reader, plans, index, state_vec, action_vec, stat)
         finally:
             reader.close()
