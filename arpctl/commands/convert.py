@@ -78,18 +78,17 @@ def _losses(bags: list[dict]) -> list[str]:
                 when = "after" if kind == "started_late" else "before"
                 lines.append(f"{b['bag']}: {loss['topic']} ({stream}) {verb} {loss['seconds']:.2f} s {when} "
                              f"the other topics: {loss['frames_lost']} frames lost")
-        if b["damage"]:
-            lines.append(f"{b['bag']}: {len(b['damage'])} damaged span(s) skipped "
-                         f"({b['damage'][0]['error']}): {b['ticks_dropped_damage']} frames dropped")
-        if b["corrupt_images"]:
-            lines.append(f"{b['bag']}: {b['corrupt_images']} corrupt image(s) skipped: "
-                         f"{b['frames_dropped_corrupt']} frames dropped")
-        if b["corrupt_messages"]:
-            lines.append(f"{b['bag']}: {b['corrupt_messages']} state/action message(s) that do not "
-                         f"deserialize were skipped")
-        if b["service_event_topics_skipped"]:
-            lines.append(f"{b['bag']}: skipped {len(b['service_event_topics_skipped'])} service-event "
-                         f"topic(s): {', '.join(b['service_event_topics_skipped'])}")
+        for key, line in (
+                ("damage", "{n} damaged span(s) skipped ({first}): {b[ticks_dropped_damage]} frames dropped"),
+                ("corrupt_images", "{n} corrupt image(s) skipped: {b[frames_dropped_corrupt]} frames dropped"),
+                ("corrupt_messages", "{n} state/action message(s) that do not deserialize were skipped"),
+                ("service_event_topics_skipped", "skipped {n} service-event topic(s): {names}")):
+            value = b[key]
+            if value:
+                n = value if isinstance(value, int) else len(value)
+                first = value[0]["error"] if key == "damage" else ""
+                names = ", ".join(value) if key == "service_event_topics_skipped" else ""
+                lines.append(f"{b['bag']}: " + line.format(n=n, b=b, first=first, names=names))
     return lines
 
 
