@@ -3,7 +3,8 @@
 The producer (an iterator) runs in a background thread and keeps up to `depth` items ready, so
 its work (reading a bag, decoding frames) overlaps the consumer's (encoding video). Items come
 out in order; an exception in the producer is raised in the consumer at that point; when the
-consumer stops early (an error, Ctrl-C), the producer is told to stop and is waited for.
+consumer stops early (an error, Ctrl-C), the producer is told to stop at its next item, and
+waited for a few seconds at most (it is a daemon thread: a long read never holds up an exit).
 """
 
 from __future__ import annotations
@@ -53,4 +54,4 @@ def prefetched(items: Iterable[T], depth: int = 2) -> Iterator[T]:
             yield item
     finally:
         stop.set()
-        thread.join()
+        thread.join(timeout=5.0)
