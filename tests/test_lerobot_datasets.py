@@ -78,6 +78,11 @@ def test_train_and_evaluate_offline_on_a_lerobot_dataset(tmp_path, name, capsys)
     report = json.loads(capsys.readouterr().out)
     assert report["samples"] == {"mixed_sizes": 30, "image_features": 11}[name]
     assert np.isfinite(report["refined_l1"])
+    if name == "mixed_sizes":   # a dataset whose cameras have other sizes is refused in one line
+        other = copy("image_features", tmp_path)
+        assert main(["eval", str(run), "--dataset", str(other), "--all-episodes"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "do not match the run's 4 / {'front': [96, 128]" in err[0]
 
 
 def test_meta_world_refuses_cameras_of_different_sizes(tmp_path):

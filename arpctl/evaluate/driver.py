@@ -55,9 +55,10 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
     from arpctl.train.loop import evaluate_in_batches, split_episodes
 
     ds = ChunkDataset(args.dataset, horizon=cfg.tokenizer.horizon, history=cfg.train.history)
-    if ds.action_dim != meta.action_dim or list(ds.cameras) != list(meta.cameras):
-        raise ArpctlError(f"{args.dataset}: action dim {ds.action_dim} / cameras {list(ds.cameras)} do not match "
-                          f"the run's {meta.action_dim} / {meta.cameras}")
+    shapes = {c: list(ds.image_shapes[c]) for c in ds.cameras}
+    if ds.action_dim != meta.action_dim or shapes != meta.image_shapes:
+        raise ArpctlError(f"{args.dataset}: action dim {ds.action_dim} / cameras {shapes} do not match "
+                          f"the run's {meta.action_dim} / {meta.image_shapes}")
     same_data = Path(args.dataset).resolve() == Path(cfg.dataset).resolve()
     if same_data and not args.all_episodes:
         split = split_episodes(ds, cfg.train.val_episodes)
