@@ -220,10 +220,10 @@ def test_files_roll_over_at_the_size_limits(tmp_path):
     ids = np.arange(len(a))
     for key in ("actions", "states", "task_index", "episode_index"):
         np.testing.assert_array_equal(a.batch(ids)[key], b.batch(ids)[key])
-    for camera in ("corner2", "wrist"):   # each file is its own encode: both are the frames, up to the codec
-        source = np.concatenate([e.images[camera] for e in eps]).astype(int)
+    for camera in ("corner2", "wrist"):   # lossless video: every file gives back the frames exactly
+        source = np.concatenate([e.images[camera] for e in eps])
         for ds in (a, b):
-            assert np.abs(ds.batch(ids)["images"][camera][:, -1].astype(int) - source).mean() < 8
+            np.testing.assert_array_equal(ds.batch(ids)["images"][camera][:, -1], source)
 
 
 def test_episode_in_parts_is_one_episode(tmp_path):
