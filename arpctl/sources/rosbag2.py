@@ -115,6 +115,7 @@ class Bag:
         self._stores: dict[str, Any] = {}
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._cut_bytes = 0                                  # SQLite3 bytes missing at the ends of files
+        self._zstd = None
         self._files = self._storage_files()
         self._read_topics()
 
@@ -286,11 +287,18 @@ class Bag:
             self.damage.append(self._missing)
 
     def _message_data(self, data: bytes) -> bytes:
-        if self.layout.compression == "message":
+        if self.layout.compression != "message":
+            return data
+        if self._zstd is None:
             import zstandard
 
-            return zstandard.ZstdDecompressor().decompress(data)
-        return data
+            self._zstd = zstandard.ZstdDecompressor()
+        import zstandard
+
+        try:  # a streaming decompressor: a frame need not record its content size
+            return self._zstd.decompressobj().decompress(data)
+        except zstandard.ZstdError:
+            return b""  # deserializes as nothing: a corrupt message, handled as on_corrupt says
 
     def _mcap_messages(self, path: Path, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
         summary = None if self.salvage else _mcap_summary(path)
