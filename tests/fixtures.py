@@ -106,7 +106,7 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
               camera_outage: tuple[float, float] | None = None, corrupt_frame: int | None = None,
               flipped_frame: int | None = None, action_until: float | None = None,
               extra_topic: bool = False, service_events: bool = False, storage: str = "mcap",
-              compression: str | None = None, split_at: float | None = None) -> Path:
+              compression: str | None = None, split_at: float | None = None, texture: bool = False) -> Path:
     """A rosbag2 folder (metadata.yaml + .mcap or .db3) with cameras, /joint_states and /action.
 
     image: "jpeg", "png", "rgb8", "bgr8" or "mono8". gaps: [a, b) seconds with no message at all;
@@ -118,10 +118,11 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
     service's request/response events recorded as rosbag2 (Jazzy) records them. storage: "mcap"
     or "sqlite3"; compression: None, "storage" (zstd MCAP chunks), "file" or "message" (zstd).
     split_at: the bag is split into two files at that second, as `ros2 bag record -b` does.
+    texture: fine noise on every frame (JPEG scaling then shows in the pixels).
     """
     events = _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints, joint_hz,
                          action_hz, action_type, camera_latency, gaps, camera_outage, corrupt_frame,
-                         flipped_frame, action_until, extra_topic)
+                         flipped_frame, action_until, extra_topic, texture)
     if split_at is None:
         return _write_events(path, events, storage, compression, service_events)
     parts = [_write_events(path.parent / f".{path.name}-part{i}", part, storage, compression, service_events)
@@ -132,7 +133,7 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
 
 def _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints, joint_hz, action_hz,
                 action_type, camera_latency, gaps, camera_outage, corrupt_frame, flipped_frame,
-                action_until, extra_topic) -> list:
+                action_until, extra_topic, texture) -> list:
     import cv2
 
     ts = _typestore()
@@ -157,6 +158,9 @@ def _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints
             continue
         t_ns = at_ns(t)
         rgb = marked_image(h, w, frame_grey(k))
+        if texture:
+            noise = np.random.default_rng(k).integers(-40, 40, rgb.shape)
+            rgb = np.clip(rgb.astype(int) + noise, 0, 255).astype(np.uint8)
         stamp = header(t_ns - int(camera_latency * 1e9))
         for topic in cameras:
             if image in ("jpeg", "png"):

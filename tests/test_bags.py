@@ -224,7 +224,7 @@ def test_cameras_of_different_sizes_convert(tmp_path, recipe):
 
 def convert_to(tmp_path, name, bag, recipe, monkeypatch, jitter: bool, threads: int):
     """Convert with frames decoded by `threads` threads, each decode delayed at random when `jitter`."""
-    rng = random.Random(name)
+    rng = random.Random(name)  # a different jitter per run
     decode = ros_messages.Frame.__call__
 
     def late(self, msg, t_ns):
@@ -241,16 +241,18 @@ def convert_to(tmp_path, name, bag, recipe, monkeypatch, jitter: bool, threads: 
 
 
 def test_same_bag_gives_byte_identical_data_and_the_same_frames(tmp_path, recipe, monkeypatch):
-    # 96x128 JPEGs into 24x32 frames: decoded at a reduced scale (formerly: full size for the first
-    # frames whose decode thread finished before the reduced scale was known)
-    bag = write_bag(tmp_path / "bag", size=(96, 128), duration=2.0)
+    # textured 480x640 JPEGs into 40x56 frames. Formerly the first frames decoded at full size or at
+    # a reduced one depending on which decode thread finished first: with this jitter, two of three
+    # runs of that code gave other pixels than a one-thread run
+    bag = write_bag(tmp_path / "bag", size=(480, 640), duration=1.0, texture=True)
+    recipe.write_text(recipe.read_text().replace("resize = [24, 32]", "resize = [40, 56]"))
     runs = [convert_to(tmp_path, f"ds{i}", bag, recipe, monkeypatch, jitter, threads)
-            for i, (jitter, threads) in enumerate([(False, 1), (True, 4), (True, 4)])]
+            for i, (jitter, threads) in enumerate([(False, 1)] + [(True, 4)] * 4)]
     parquet = [(r / "data/chunk-000/file-000.parquet").read_bytes() for r in runs]
-    assert parquet[0] == parquet[1] == parquet[2]
-    frames = [ChunkDataset(r, horizon=1).batch(np.arange(20))["images"]["image"] for r in runs]
-    np.testing.assert_array_equal(frames[0], frames[1])
-    np.testing.assert_array_equal(frames[0], frames[2])
+    assert all(p == parquet[0] for p in parquet)
+    frames = [ChunkDataset(r, horizon=1).batch(np.arange(10))["images"]["image"] for r in runs]
+    for other in frames[1:]:
+        np.testing.assert_array_equal(frames[0], other)
 
 
 def test_long_episodes_come_in_parts_and_give_the_same_dataset(tmp_path, recipe, monkeypatch):
