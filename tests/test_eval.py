@@ -24,6 +24,8 @@ def test_periodic_evaluation_reports_top5_score(trained):
     evals = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert [e["epoch"] for e in evals] == [1, 2]
     assert all(e["task"] == TASK and e["episodes"] == 1 for e in evals)
+    # the per-episode outcomes the ablation tables bootstrap, consistent with the rate
+    assert all(e["successes"] in ([0], [1]) and e["success_rate"] == e["successes"][0] for e in evals)
     last = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()][-1]
     assert last["score_top5"] == pytest.approx(sum(e["success_rate"] for e in evals) / 2)
 

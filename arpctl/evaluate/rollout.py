@@ -137,7 +137,9 @@ class PeriodicEvaluator:
             self.env = self.env_factory(self.task)
         records = list(evaluate_policy(policy, self.env, self.task, self.episodes, self.seed,
                                        self.execute_steps, progress=self.progress))
-        summary = {"epoch": epoch, "task": self.task, **summarize(records)}
+        # the per-episode outcomes (in evaluation-seed order) are what ablation tables bootstrap
+        summary = {"epoch": epoch, "task": self.task, **summarize(records),
+                   "successes": [int(r["success"]) for r in records]}
         with open(self.path, "a") as f:
             f.write(json.dumps(summary) + "\n")
         rates = [r["success_rate"] for r in self.history()]
