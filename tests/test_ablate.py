@@ -79,6 +79,32 @@ def test_tiny_ablation_runs_and_rerun_reuses_cells(spec, tmp_path, capsys):
     assert main(ablate_args(spec, out, "--jobs", "2", "--format", "json")) == 0
     assert json.loads(capsys.readouterr().out) == table
     assert model_files(out) == before  # nothing was trained again
+    assert table["columns"][0]["best"] in ("MLP", "IRH")
+    assert all(row["cells"][TASK]["episodes"] == 1 for row in table["rows"])  # n = 2 seeds x 1 episode
+
+    # a BC baseline added to the finished ablation: only its cells train, on the same seeds and evaluation
+    assert main(ablate_args(spec, out, "--jobs", "2", "--format", "json", "--baseline", "bc")) == 0
+    with_bc = json.loads(capsys.readouterr().out)
+    assert [row["label"] for row in with_bc["rows"]] == ["MLP", "IRH", "BC baseline"]
+    assert with_bc["rows"][:2] == table["rows"][:2]  # the variants' cells and tests are unchanged
+    bc = with_bc["rows"][2]
+    assert bc["baseline"] is True and bc["cells"][TASK]["n"] == 2 and not bc["cells"][TASK]["best"]
+    assert isinstance(bc["cells"][TASK]["tied_with_best"], bool)
+    assert with_bc["columns"][0]["best"] == table["columns"][0]["best"]  # never the best itself
+    for seed in (0, 1):
+        bc_run = out / "cells" / TASK / "baseline-bc" / f"seed-{seed}"
+        cfg = json.loads((bc_run / "config.json").read_text())["config"]
+        assert cfg["policy"] == "bc" and cfg["train"]["seed"] == seed and cfg["train"]["eval_episodes"] == 1
+        evals = [json.loads(line) for line in (bc_run / "eval.jsonl").read_text().splitlines()]
+        assert evals and all(len(e["successes"]) == 1 for e in evals)
+    assert {p: t for p, t in model_files(out).items() if "baseline-bc" not in p.parts} == before
+
+    # the stored plan keeps the baseline; --plan lists its cells, with no Stage I to wait for
+    assert main(ablate_args(spec, out, "--plan")) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    bc_lines = [line for line in lines if line["cell"].startswith(f"{TASK}/baseline-bc/")]
+    assert len(lines) == 6 and len(bc_lines) == 2
+    assert all(line["wave"] == 0 and line["finished"] and "--policy bc" in line["command"] for line in bc_lines)
 
     # another budget in the same folder is refused instead of mixing results
     assert main(ablate_args(spec, out, "--policy-epochs", "3")) == 2
@@ -126,3 +152,11 @@ def test_offline_ablation_on_a_dataset_reports_action_error(spec, tmp_path, caps
     offline = json.loads((out / "cells" / demos.name / "irh" / "seed-0" / "offline.json").read_text())
     assert offline["episodes"] == [2] and offline["refined_l1"] == pytest.approx(
         table["rows"][1]["cells"][demos.name]["mean"])
+
+
+def test_an_unknown_baseline_is_a_usage_error(spec, tmp_path, capsys):
+    out = tmp_path / "bad"
+    assert main(ablate_args(spec, out, "--baseline", "dagger")) == 2
+    assert "--baseline: unknown baseline 'dagger' (expected one of bc)" in capsys.readouterr().err
+    assert not out.exists()  # refused before anything was collected or written
+    assert main(["ablate", "table", str(out), "--baseline", "bc"]) == 2

@@ -1,6 +1,6 @@
 import pytest
 
-from arpctl.ablate.specs import SPEC_DIR, list_specs, load_spec
+from arpctl.ablate.specs import BASELINES, SPEC_DIR, list_specs, load_spec
 from arpctl.util.errors import UsageError
 
 
@@ -101,6 +101,12 @@ def _write(tmp_path, text):
 def test_minimal_spec_in_a_file(tmp_path):
     spec = load_spec(_write(tmp_path, GOOD))
     assert spec.name == "spec" and spec.default_variant.label == "A" and spec.metric.unit == "%"
+    assert spec.baselines == []
+
+
+def test_a_spec_can_declare_a_baseline_row(tmp_path):
+    spec = load_spec(_write(tmp_path, 'baselines = ["bc", "bc"]\n' + GOOD))
+    assert spec.baselines == ["bc"]
 
 
 @pytest.mark.parametrize("text, message", [
@@ -115,6 +121,9 @@ def test_minimal_spec_in_a_file(tmp_path):
     (GOOD.replace('title = "t"', 'marker_columns = ["Align"]\ntitle = "t"'), "markers: expected exactly"),
     (GOOD.replace('title = "t"\n', ""), "missing key title"),
     ("title = [", "not valid TOML"),
+    ('baselines = ["bcc"]\n' + GOOD, r"baselines: unknown baseline 'bcc' \(expected one of bc\)"),
+    ('baselines = "bc"\n' + GOOD, "baselines: expected list"),
+    (GOOD.replace('name = "a"', 'name = "baseline-bc"'), "reserved for a baseline"),
 ])
 def test_bad_specs_name_the_field(tmp_path, text, message):
     with pytest.raises(UsageError, match=message):
@@ -138,3 +147,5 @@ def test_every_variant_parses_as_train_flags():
     assert (obs.quantizer, obs.decoder, obs.align_weight) == ("fsq", "obs-cond", 0.0)
     assert [parsed["irh-steps", f"steps-{k}"].irh_steps for k in (1, 2, 3, 5)] == [1, 2, 3, 5]
     assert [parsed["head", h].head for h in ("mlp", "ddpm", "flow", "irh")] == ["mlp", "ddpm", "flow", "irh"]
+    for baseline in BASELINES.values():  # a baseline's flags are train flags too
+        assert parser.parse_args(["data/x", "--out", "runs/x", *baseline.args]).policy == "bc"

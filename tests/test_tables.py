@@ -42,19 +42,26 @@ def test_summary_mean_and_sample_std():
 
 def test_best_ties_missing_and_average():
     cells = success_table().cells()
-    assert [cells[r, "MW-Hard"].best for r in "ABCD"] == [True, True, False, False]
+    # the first of equal means is the best; the others are tested against it, and none is bold
+    assert [cells[r, "MW-Hard"].best for r in "ABCD"] == [True, False, False, False]
+    assert [cells[r, "MW-Hard"].tied for r in "ABCD"] == [None, True, True, None]
+    assert [cells[r, "MW-Hard"].dagger for r in "ABCD"] == [True, True, True, False]
     assert [cells[r, "reach"].best for r in "ABCD"] == [False, False, True, False]
+    assert not any(cell.bold for cell in cells.values())  # a one-seed best (C) is tied with every row
+    assert cells["C", "reach"].ci is None and cells["A", "reach"].tied
     assert cells["D", "MW-Hard"].mean is None and cells["B", "reach"].mean is None
     # Avg. over columns: A from per-seed averages [.35, .55, .45]; C from one seed each.
     assert cells["A", AVERAGE].mean == pytest.approx(0.45) and cells["A", AVERAGE].std == pytest.approx(0.1)
     assert cells["C", AVERAGE].mean == pytest.approx(0.45) and cells["C", AVERAGE].std is None
     assert cells["B", AVERAGE].mean is None and cells["D", AVERAGE].mean is None
-    assert [cells[r, AVERAGE].best for r in "ABCD"] == [True, False, True, False]
+    assert [cells[r, AVERAGE].best for r in "ABCD"] == [True, False, False, False]
+    assert cells["C", AVERAGE].tied
 
 
 def test_lower_is_better_and_missing_never_best():
     cells = error_table().cells()
     assert [cells[r, "recon L1"].best for r in "XYZ"] == [True, False, False]
+    assert cells["Z", "recon L1"].tied is None and not cells["Z", "recon L1"].dagger
     assert cells["X", "recon L1"].mean == pytest.approx(0.01235)
     # One column: no Avg.
     assert [c.name for c in error_table().display_columns] == ["recon L1"]
@@ -72,18 +79,23 @@ def test_markdown_cells():
     assert lines[0] == "**Core**"
     assert lines[2] == "| Variant | Align | IRH | MW-Hard | reach | Avg. |"
     rows = {line.split(" | ")[0][2:]: line for line in lines[4:8]}
-    assert rows["A"] == "| A | ✓ | ✓ | **60.0** ± 10.0 | 30.0 ± 10.0 | **45.0** ± 10.0 |"
-    assert rows["B"] == "| B | × | ✓ | **60.0** ± 5.0 | — | — |"
-    assert rows["C"] == "| C | ✓ | × | 10.0 | **80.0** | **45.0** |"
+    # ties with the best carry a dagger and nobody is bold; a cell off the common n says its own
+    assert rows["A"] == "| A | ✓ | ✓ | 60.0 ± 10.0 † | 30.0 ± 10.0 † | 45.0 ± 10.0 † |"
+    assert rows["B"] == "| B | × | ✓ | 60.0 ± 5.0 † | — | — |"
+    assert rows["C"] == "| C | ✓ | × | 10.0 † (n = 1) | 80.0 † (n = 1) | 45.0 † |"
     # A zero success rate is a result, not a missing cell.
-    assert rows["D"] == "| D | × | × | — | 0.0 ± 0.0 | — |"
-    assert lines[-1] == "Success Rate (%)."
+    assert rows["D"] == "| D | × | × | — | 0.0 ± 0.0 † (n = 2) | — |"
+    assert "**" not in "".join(lines[2:])
+    notes = lines[lines.index("Success Rate (%).") + 1:]
+    assert notes[0] == "n = 3 seeds."
+    assert notes[1].startswith("Bold: the best, when every other row is below it beyond noise")
+    assert notes[2].startswith("† not distinguishable from the best")
 
 
 def test_markdown_errors_in_significant_digits():
     text = render(error_table(), "markdown")
-    assert "| X | **0.01235** ± 1.4e-05 |" in text
-    assert "| Y | 0.5 |" in text and "| Z | — |" in text
+    assert "| X | 0.01235 ± 1.4e-05 † |" in text
+    assert "| Y | 0.5 † (n = 1) |" in text and "| Z | — |" in text
 
 
 def test_csv_parses_back_to_the_same_numbers():
@@ -98,7 +110,11 @@ def test_csv_parses_back_to_the_same_numbers():
             assert (float(r[f"{col} mean"]) if r[f"{col} mean"] else None) == cell.mean
             assert (float(r[f"{col} std"]) if r[f"{col} std"] else None) == cell.std
             assert int(r[f"{col} n"]) == cell.n
+            assert r[f"{col} tied_with_best"] == {None: "", True: "true", False: "false"}[cell.tied]
+            assert (float(r[f"{col} ci_low"]) if r[f"{col} ci_low"] else None) == (cell.ci and cell.ci[0])
     assert rows[1]["reach mean"] == "" and rows[3]["reach mean"] == "0.0"
+    assert [r["MW-Hard best"] for r in rows] == ["true", "false", "false", ""]
+    assert [r["baseline"] for r in rows] == ["false"] * 4
 
 
 def test_json_parses_back_to_the_same_numbers():
@@ -115,9 +131,12 @@ def test_json_parses_back_to_the_same_numbers():
             if cell.mean is None:
                 assert got is None
             else:
-                assert got == {"mean": cell.mean, "std": cell.std, "n": cell.n,
-                               "values": cell.values, "best": cell.best}
+                assert got == {"mean": cell.mean, "std": cell.std, "n": cell.n, "episodes": None,
+                               "values": cell.values, "best": cell.best, "tied_with_best": cell.tied,
+                               "ci_low": cell.ci and cell.ci[0], "ci_high": cell.ci and cell.ci[1]}
     assert doc["rows"][0]["cells"]["MW-Hard"]["values"] == [0.5, 0.7, 0.6]
+    assert doc["columns"][0]["best"] == "A" and doc["columns"][0]["best_beyond_noise"] is False
+    assert doc["significance"]["level"] == 0.95 and doc["notes"][0] == "n = 3 seeds."
 
 
 def _unescaped_amps(line: str) -> int:
@@ -139,9 +158,11 @@ def test_latex_booktabs_shape():
     assert len(body) == 4
     for line in [lines[mid - 1], *body]:
         assert _unescaped_amps(line) == ncols - 1 and line.endswith(r"\\")
-    assert body[0].startswith(r"a\_b \& 50\%\# & $\checkmark$ & $\checkmark$ & \textbf{60.0} $\pm$ 10.0")
-    assert body[1] == r"B & $\times$ & $\checkmark$ & \textbf{60.0} $\pm$ 5.0 & --- & --- \\"
-    assert r"\caption{Success Rate (\%).}" in text
+    assert body[0].startswith(r"a\_b \& 50\%\# & $\checkmark$ & $\checkmark$ & 60.0 $\pm$ 10.0$^\dagger$")
+    assert body[1] == r"B & $\times$ & $\checkmark$ & 60.0 $\pm$ 5.0$^\dagger$ & --- & --- \\"
+    assert r"\caption{Success Rate (\%). n = 3 seeds. Bold: the best" in text
+    assert r"95\% paired bootstrap" in text and r"$^\dagger$ not distinguishable" in text
+    assert r"\textbf" not in text
 
 
 def test_table_for_spec_uses_labels_and_markers():
@@ -151,6 +172,7 @@ def test_table_for_spec_uses_labels_and_markers():
     assert table.markers["+ IRH"] == {"Align": False, "IRH": True}
     cells = table.cells()
     assert cells["ARP (Ours)", "MW-Hard"].best and cells["ARP (Ours)", "MW-Hard"].mean == pytest.approx(0.8)
+    assert cells["Neither", "MW-Hard"].tied  # one seed against two: too few to tell
     assert cells["+ Align", "MW-Hard"].mean is None
     with pytest.raises(UsageError, match="no variant 'full'"):
         table_for_spec(spec, ["MW-Hard"], {("full", "MW-Hard"): [0.5]})

@@ -4,6 +4,7 @@ Layout of an ablation folder:
   ablation.json                 what was asked (table, columns and their datasets, seeds, budget, options)
   data/<task>/                  demos collected for --task columns
   cells/<column>/<variant>/seed-<s>/    an `arpctl train` run (+ offline.json when scored offline)
+  cells/<column>/baseline-bc/seed-<s>/  with --baseline bc: the BC baseline on the same data and seeds
   curves.png, tsne.png          with --plot
 
 Cells that only differ in Stage II share one Stage I: the first of them trains it, the others
@@ -22,7 +23,7 @@ import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from arpctl.ablate.specs import AblationSpec, load_spec
+from arpctl.ablate.specs import BASELINES, AblationSpec, load_spec
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json, read_json
 from arpctl.util.progress import Progress
@@ -59,6 +60,7 @@ class Plan:
     seeds: int
     budget: str
     options: list[str] = field(default_factory=list)   # extra `arpctl train` flags for every cell
+    baselines: list[str] = field(default_factory=list)  # names in specs.BASELINES: one more row each
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -66,7 +68,7 @@ class Plan:
     @classmethod
     def from_dict(cls, doc: dict) -> "Plan":
         return cls(doc["table"], [Column(**c) for c in doc["columns"]], doc["seeds"], doc["budget"],
-                   doc.get("options", []))
+                   doc.get("options", []), doc.get("baselines", []))
 
 
 @dataclass
@@ -106,26 +108,34 @@ def stage_one_signature(args: list[str]) -> tuple:
     return tuple((flag, _flag_value(args, flag)) for flag in STAGE_ONE_FLAGS)
 
 
-def build_cells(plan: Plan, spec: AblationSpec, root: Path) -> list[Cell]:
+def _train_args(plan: Plan, column: Column, seed: int, own_args: list[str]) -> list[str]:
+    """A cell's `arpctl train` flags: the seed, the budget, the plan's options, then its own."""
     budget = BUDGETS[plan.budget]
+    args = ["--seed", str(seed), "--tokenizer-epochs", str(budget["tokenizer_epochs"]),
+            "--policy-epochs", str(budget["policy_epochs"])]
+    if column.simulator_task:
+        args += ["--eval-every", str(budget["eval_every"]), "--eval-episodes",
+                 str(budget["eval_episodes"]), "--eval-task", column.simulator_task, "--val-episodes", "0"]
+    return args + [*plan.options, *own_args, "--no-progress", "--no-plot"]
+
+
+def build_cells(plan: Plan, spec: AblationSpec, root: Path) -> list[Cell]:
     cells = []
     for column in plan.columns:
         owners: dict[tuple, Cell] = {}
         for seed in range(plan.seeds):
             for variant in spec.variants:
-                args = ["--seed", str(seed), "--tokenizer-epochs", str(budget["tokenizer_epochs"]),
-                        "--policy-epochs", str(budget["policy_epochs"])]
-                if column.simulator_task:
-                    args += ["--eval-every", str(budget["eval_every"]), "--eval-episodes",
-                             str(budget["eval_episodes"]), "--eval-task", column.simulator_task,
-                             "--val-episodes", "0"]
-                args += [*plan.options, *variant.args, "--no-progress", "--no-plot"]
                 cell = Cell(column, variant.name, seed, root / "cells" / column.name / variant.name / f"seed-{seed}",
-                            args)
-                owner = owners.setdefault(stage_one_signature(args), cell)
+                            _train_args(plan, column, seed, variant.args))
+                owner = owners.setdefault(stage_one_signature(cell.train_args), cell)
                 if owner is not cell:
                     cell.tokenizer_from = owner.folder
                 cells.append(cell)
+            for name in plan.baselines:  # no Stage I to share: a baseline is its own policy
+                baseline = BASELINES[name]
+                cells.append(Cell(column, baseline.name, seed,
+                                  root / "cells" / column.name / baseline.name / f"seed-{seed}",
+                                  _train_args(plan, column, seed, baseline.args)))
     return cells
 
 
@@ -137,17 +147,51 @@ def cell_finished(cell: Cell) -> bool:
     return bool(cell.column.simulator_task) or (cell.folder / OFFLINE).is_file()
 
 
-def cell_result(cell: Cell) -> float | None:
-    """The cell's number for the table: top-5 success score, or the offline refined-action L1."""
+def cell_result(cell: Cell):
+    """(the cell's number, what its seed measured for the bootstrap), or None when unfinished.
+
+    The number is the top-5 success score, or the offline refined-action L1.
+    """
+    from arpctl.ablate.significance import value_sample
     from arpctl.train.run_folder import EVAL_FILE, top5_score
     from arpctl.util.jsonl import read_jsonl
 
     if not cell_finished(cell):
         return None
     if cell.column.simulator_task:
-        rates = [r["success_rate"] for r in read_jsonl(cell.folder / EVAL_FILE, bad_lines="skip")]
-        return top5_score(rates) if rates else None
-    return float(read_json(cell.folder / OFFLINE)["refined_l1"])
+        records = read_jsonl(cell.folder / EVAL_FILE, bad_lines="skip")
+        if not records:
+            return None
+        return top5_score([r["success_rate"] for r in records]), evaluation_sample(cell.seed, records)
+    l1 = float(read_json(cell.folder / OFFLINE)["refined_l1"])
+    return l1, value_sample(cell.seed, l1)
+
+
+def evaluation_sample(seed: int, records: list[dict]):
+    """The episodes of a run's evaluations (eval.jsonl records) as a bootstrap sample.
+
+    Records hold their episodes' 0/1 outcomes in `successes`; older ones only a success rate and
+    an episode count, from which the counts (all the bootstrap of one evaluation needs) are
+    rebuilt, without an episode order to pair on. Evaluations of different sizes are resampled
+    at the seed level only.
+    """
+    from arpctl.ablate.significance import SeedSample, TOP, episode_sample
+
+    stored = all(isinstance(r.get("successes"), list) and len(r["successes"]) == r.get("episodes")
+                 for r in records)
+    sizes = {len(r["successes"]) if stored else r.get("episodes") for r in records}
+    if len(sizes) != 1 or not isinstance(next(iter(sizes)), int) or next(iter(sizes)) < 1:
+        import numpy as np
+
+        return SeedSample(seed, np.array([[r["success_rate"]] for r in records]), top=TOP)
+    if stored:
+        return episode_sample(seed, [[int(bool(x)) for x in r["successes"]] for r in records])
+    n = sizes.pop()
+    rebuilt = []
+    for r in records:
+        k = round(r["success_rate"] * n)
+        rebuilt.append([1] * k + [0] * (n - k))
+    return episode_sample(seed, rebuilt, paired=False)
 
 
 def plan_lines(cells: list[Cell]) -> list[dict]:
@@ -253,13 +297,15 @@ def table_of(plan: Plan, spec: AblationSpec, cells: list[Cell]):
     from arpctl.ablate.tables import Column as TableColumn, table_for_spec
 
     values: dict[tuple[str, str], list[float]] = {}
+    samples: dict[tuple[str, str], list] = {}
     for cell in cells:
         result = cell_result(cell)
         if result is not None:
-            values.setdefault((cell.variant, cell.column.name), []).append(result)
+            values.setdefault((cell.variant, cell.column.name), []).append(result[0])
+            samples.setdefault((cell.variant, cell.column.name), []).append(result[1])
     offline = not all(c.simulator_task for c in plan.columns)
     columns = [TableColumn(c.name, higher_is_better=not offline, unit="" if offline else "%") for c in plan.columns]
-    table = table_for_spec(spec, columns, values)
+    table = table_for_spec(spec, columns, values, samples=samples, baselines=plan.baselines)
     if offline:
         table.caption = f"{spec.title}. Offline action error (L1, normalised units; lower is better)."
     return table
@@ -272,16 +318,26 @@ def load_plan(root: Path) -> Plan:
     return Plan.from_dict(read_json(path))
 
 
-def save_plan(root: Path, plan: Plan) -> None:
+def save_plan(root: Path, plan: Plan) -> Plan:
+    """Store the plan, or check it against the stored one; returns the plan the folder now holds.
+
+    A plan that only adds baselines to a stored one extends it (its cells are new folders, the
+    others stay valid); one that omits stored baselines keeps them.
+    """
     path = root / MANIFEST
     if path.is_file():
         old = Plan.from_dict(read_json(path))
-        if old.to_dict() != plan.to_dict():
+        merged = Plan(**{**plan.to_dict(), "columns": plan.columns,
+                         "baselines": list(dict.fromkeys(old.baselines + plan.baselines))})
+        if {**old.to_dict(), "baselines": []} != {**plan.to_dict(), "baselines": []}:
             raise UsageError(f"{root}: holds an ablation with other options ({old.table}, {old.seeds} seeds, "
                              f"budget {old.budget}); use another --out, or --force to start again")
-        return
+        if merged.baselines != old.baselines:
+            atomic_write_json(path, merged.to_dict())
+        return merged
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, plan.to_dict())
+    return plan
 
 
 def load_ablation(root: Path) -> tuple[Plan, AblationSpec, list[Cell]]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from arpctl.ablate.cells import (Column, Plan, build_cells, describe_failures, dump_plan, load_ablation,
                              run_cells, save_plan, table_of)
-from arpctl.ablate.specs import list_specs, load_spec
+from arpctl.ablate.specs import check_baselines, list_specs, load_spec
 from arpctl.util.errors import ArpctlError, UsageError
 
 log = logging.getLogger("arpctl")
@@ -73,6 +73,15 @@ def print_table(plan: Plan, spec, cells, fmt: str) -> None:
     sys.stdout.flush()
 
 
+def print_differences(root: Path) -> None:
+    """Each row's difference to its column's best, with its 95% interval (what the daggers stand for)."""
+    from arpctl.ablate.tables import differences
+
+    plan, spec, cells = load_ablation(root)
+    sys.stdout.write("\n" + "\n".join(differences(table_of(plan, spec, cells))) + "\n")
+    sys.stdout.flush()
+
+
 def plot_ablation(root: Path, plan: Plan, spec, cells) -> None:
     from arpctl.ablate.cells import cell_finished
     from arpctl.train.curves import plot_training_curves
@@ -93,6 +102,8 @@ def ablate_from_args(args: argparse.Namespace) -> int:
     if args.table == "table":
         if not args.folder:
             raise UsageError("ablate table: give the ablation folder, e.g. `arpctl ablate table abl/core`")
+        if args.baseline:
+            raise UsageError("ablate table: --baseline adds cells; give it when running the ablation")
         plan, spec, cells = load_ablation(Path(args.folder))
         print_table(plan, spec, cells, args.format)
         if args.plot:
@@ -110,21 +121,18 @@ def ablate_from_args(args: argparse.Namespace) -> int:
     if args.table.endswith(".toml"):
         args.table = str(Path(args.table).resolve())  # cells reload the spec from the manifest
     spec = load_spec(args.table)
+    baselines = check_baselines([*spec.baselines, *args.baseline], "--baseline")
     root = Path(args.out)
     if args.force and root.exists() and not args.plan:
         shutil.rmtree(root)
     columns = _columns(args, root)
-    plan = Plan(args.table, columns, args.seeds, args.budget, _options(args))
+    plan = save_plan(root, Plan(args.table, columns, args.seeds, args.budget, _options(args), baselines))
     cells = build_cells(plan, spec, root)
+    if args.task:
+        _collect(columns, args)  # with --plan too: the printed commands train on these datasets
     if args.plan:
-        if args.task:
-            _collect(columns, args)  # the printed commands train on these datasets
-        save_plan(root, plan)
         dump_plan(cells)
         return 0
-    save_plan(root, plan)
-    if args.task:
-        _collect(columns, args)
     failed = run_cells(cells, args.jobs, progress=not args.no_progress)
     print_table(plan, spec, cells, args.format)
     if args.plot:

@@ -4,7 +4,8 @@ A spec names the table (title, caption), the metric its cells hold, the check-ma
 paper prints (core ablation: Align, IRH) and the ordered variants. A variant's `args` are the
 extra `arpctl train` flags on top of the ARP defaults; exactly one variant is the full ARP
 default (`default = true`). `paper` holds the paper's published numbers (percent) per benchmark,
-for comparison only.
+for comparison only. `baselines` (optional) names reference policies from BASELINES trained beside
+the variants on the same data, seeds and evaluation, e.g. `baselines = ["bc"]`.
 """
 
 from __future__ import annotations
@@ -19,10 +20,29 @@ from arpctl.util.errors import UsageError
 
 SPEC_DIR = Path(__file__).resolve().parents[2] / "ablations"
 
-_TOP_KEYS = {"title", "caption", "marker_columns", "metric", "variants"}
+_TOP_KEYS = {"title", "caption", "marker_columns", "metric", "variants", "baselines"}
 _METRIC_KEYS = {"key", "label", "unit", "higher_is_better"}
 _VARIANT_KEYS = {"name", "label", "args", "markers", "paper", "default"}
 _SLUG = re.compile(r"^[a-z0-9][a-z0-9._-]*$")  # a variant name becomes a folder name
+
+
+@dataclass(frozen=True)
+class Baseline:
+    name: str          # its cells' folder name (no variant may take it)
+    label: str         # its table row
+    args: list[str]    # its `arpctl train` flags, instead of a variant's
+
+
+# `--baseline NAME` / `baselines = [NAME]`: reference policies an ablation can add as a row
+BASELINES = {"bc": Baseline("baseline-bc", "BC baseline", ["--policy", "bc"])}
+
+
+def check_baselines(names, where: str) -> list[str]:
+    """The names, checked against BASELINES, deduplicated in order."""
+    for name in names:
+        if name not in BASELINES:
+            raise UsageError(f"{where}: unknown baseline {name!r} (expected one of {', '.join(BASELINES)})")
+    return list(dict.fromkeys(names))
 
 
 @dataclass(frozen=True)
@@ -52,6 +72,7 @@ class AblationSpec:
     marker_columns: list[str]
     variants: list[Variant]
     path: Path
+    baselines: list[str] = field(default_factory=list)   # names in BASELINES
 
     @property
     def default_variant(self) -> Variant:
@@ -102,6 +123,12 @@ def _parse(path: Path, doc: dict[str, Any]) -> AblationSpec:
         dupes = sorted({x for x in seen if seen.count(x) > 1})
         if dupes:
             raise UsageError(f"{path}: variants: duplicate {attr} {', '.join(dupes)}")
+    taken = sorted({v.name for v in variants} & {b.name for b in BASELINES.values()})
+    if taken:
+        raise UsageError(f"{path}: variants: the name {taken[0]} is reserved for a baseline's cells")
+    baselines = _typed(path, "baselines", doc.get("baselines", []), list)
+    for name in baselines:
+        _typed(path, "baselines[]", name, str)
     defaults = [v.name for v in variants if v.default]
     if len(defaults) != 1:
         raise UsageError(f"{path}: variants: expected exactly one with default = true (the full ARP), "
@@ -114,6 +141,7 @@ def _parse(path: Path, doc: dict[str, Any]) -> AblationSpec:
         marker_columns=marker_columns,
         variants=variants,
         path=path,
+        baselines=check_baselines(baselines, f"{path}: baselines"),
     )
 
 

@@ -4,11 +4,15 @@
   arpctl ablate head --dataset data/mw-reach --seeds 3 --jobs 2 --out ablations/head
   arpctl ablate quantizer --dataset data/libero-object --out abl/q      # offline metrics (no simulator)
   arpctl ablate core --task reach-v3 --out abl/core --plan | jq -r .command   # for a scheduler
+  arpctl ablate core --task reach-v3 --seeds 3 --baseline bc --out abl/core   # + a BC baseline row
   arpctl ablate table abl/core --format latex                         # reprint from finished cells
 
 Tables: core (alignment x IRH), quantizer (VQ, LFQ, Obs-Cond., FSQ), head (MLP, DDPM, flow, IRH),
 irh-steps (1, 2, 3, 5). Cells are normal run folders under --out/cells; finished cells are reused,
 so an interrupted ablation resumes where it stopped. Missing cells print as missing, never as zero.
+The table shows n (seeds x episodes) and bolds the best only when every other row is below it
+beyond noise (a 95% paired bootstrap over seeds and episodes); rows tied with it carry a dagger.
+`--baseline bc` adds a BC baseline row (rerun with it on a finished ablation: only its cells train).
 """
 
 from __future__ import annotations
@@ -38,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=128, help="with --task: camera resolution [128]")
     p.add_argument("--offline", action="store_true",
                    help="score offline (held-out action error) even where a simulator exists")
+    p.add_argument("--baseline", action="append", default=[], metavar="POLICY",
+                   help="add a baseline row trained on the same data, seeds and evaluation: bc (plain behaviour "
+                        "cloning, `arpctl train --policy bc`); never the best, still tested against it")
     p.add_argument("--jobs", type=int, default=1, help="cells trained in parallel processes [1]")
     p.add_argument("--plan", action="store_true",
                    help="print one JSON line per cell (its exact commands) and run nothing")

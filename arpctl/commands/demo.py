@@ -1,9 +1,12 @@
 """The whole loop on a built-in Meta-World task, at a laptop budget.
 
 Collects scripted demos, runs a small `core` ablation (alignment x IRH, 2 seeds, 2 cells at a
-time) with Meta-World evaluations during training, prints the table, and draws the training
-curves and the t-SNE figure of visual embeddings against action latents. Rerunning reuses what
-is finished, so an interrupted demo continues where it stopped.
+time) with Meta-World evaluations during training, prints the table (n = seeds x episodes, the
+best bold only when it beats every other row beyond noise, daggers on the rows tied with it) and
+each row's difference to the best with its 95% bootstrap interval, and draws the training curves
+and the t-SNE figure of visual embeddings against action latents. `--baseline bc` adds a plain
+behaviour-cloning row. Rerunning reuses what is finished, so an interrupted demo continues where
+it stopped.
 """
 
 from __future__ import annotations
@@ -27,7 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy-epochs", type=int, default=30, help="[30]")
     p.add_argument("--eval-every", type=int, default=10, help="policy epochs between evaluations [10]")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation [10]")
-    p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown")
+    p.add_argument("--baseline", action="append", default=[], metavar="POLICY",
+                   help="add a baseline row: bc (plain behaviour cloning on the same demos and seeds)")
+    p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown",
+                   help="the table's format; markdown adds each row's difference to the best [markdown]")
     p.add_argument("--force", action="store_true", help="start again from nothing")
     p.add_argument("--no-progress", action="store_true")
 
@@ -36,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from arpctl.ablate.driver import ablate_from_args
+    from arpctl.ablate.driver import ablate_from_args, print_differences
 
     log = logging.getLogger("arpctl")
     out = Path(args.out)
@@ -47,7 +53,9 @@ def run(args: argparse.Namespace) -> int:
         budget="small", tokenizer_epochs=args.tokenizer_epochs, policy_epochs=args.policy_epochs,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, set=[],
         episodes=args.episodes, image_size=args.image_size, offline=False, jobs=args.jobs, plan=False,
-        format=args.format, plot=True, force=args.force, no_progress=args.no_progress)
+        format=args.format, plot=True, force=args.force, no_progress=args.no_progress, baseline=args.baseline)
     code = ablate_from_args(ablate_args)
+    if args.format == "markdown":  # the other formats carry the intervals themselves
+        print_differences(out)
     log.info("pictures: %s, %s; cells: %s", out / "curves.png", out / "tsne.png", out / "cells")
     return code
