@@ -47,8 +47,8 @@ def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, index, state_
             for ordinal, rows in zip(unique, np.split(order, starts[1:])):
                 wanted[name].setdefault(int(ordinal), []).append((p, rows))
         last_needed.append({name: int(ordinals[name][a:b].max()) for name in cameras})
-    states = index["state"].values.array().astype(np.float32)
-    actions = index["action"].values.array().astype(np.float32)
+    states = index["state"].values.array().astype(np.float32, copy=False)
+    actions = index["action"].values.array().astype(np.float32, copy=False)
     images: dict[int, dict[str, np.ndarray]] = {}
     bad: dict[int, np.ndarray] = {}
     yielded = [0] * len(plans)

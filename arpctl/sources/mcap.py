@@ -13,6 +13,7 @@ early (and the frames that costs), service-event topics skipped.
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -153,7 +154,7 @@ def damaged_ticks(ticks: np.ndarray, pick_times: dict[str, np.ndarray], topic_of
 # -- the source ----------------------------------------------------------------------------------
 
 class _Rows:
-    """A growing (n, d) float64 array: one row per message, without a Python object per row."""
+    """A growing (n, d) float32 array (what the dataset stores): one row per message, no Python object each."""
 
     def __init__(self) -> None:
         self.data: np.ndarray | None = None
@@ -161,14 +162,14 @@ class _Rows:
 
     def append(self, row: np.ndarray) -> None:
         if self.data is None:
-            self.data = np.empty((1024, row.size))
+            self.data = np.empty((1024, row.size), np.float32)
         elif self.n == len(self.data):
             self.data = np.concatenate([self.data, np.empty_like(self.data)])
         self.data[self.n] = row
         self.n += 1
 
     def array(self) -> np.ndarray:
-        return np.zeros((0, 0)) if self.data is None else self.data[: self.n]
+        return np.zeros((0, 0), np.float32) if self.data is None else self.data[: self.n]
 
 
 @dataclass
@@ -179,14 +180,16 @@ class _Index:
     two counts); for state and action, its row in `values`.
     """
 
-    times: list[int] = field(default_factory=list)
-    ids: list[int] = field(default_factory=list)
+    # int64 arrays, not lists: 8 bytes a message, where an hour of 200 Hz topics is millions of them
+    times: array = field(default_factory=lambda: array("q"))
+    ids: array = field(default_factory=lambda: array("q"))
     values: _Rows = field(default_factory=_Rows)              # state/action vectors
 
     def sorted(self) -> tuple[np.ndarray, np.ndarray]:
-        times = np.asarray(self.times, dtype=np.int64)
+        times = np.frombuffer(self.times, dtype=np.int64) if self.times else np.zeros(0, np.int64)
         order = np.argsort(times, kind="stable")
-        return times[order], np.asarray(self.ids, dtype=np.int64)[order]
+        ids = np.frombuffer(self.ids, dtype=np.int64) if self.ids else np.zeros(0, np.int64)
+        return times[order], ids[order]
 
 
 class McapSource:
