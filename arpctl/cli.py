@@ -10,7 +10,7 @@ import sys
 
 from arpctl import __version__
 from arpctl.commands import COMMANDS
-from arpctl.util.errors import EXIT_INTERRUPTED, ArpctlError
+from arpctl.util.errors import EXIT_FAILURE, EXIT_INTERRUPTED, ArpctlError
 
 log = logging.getLogger("arpctl")
 
@@ -41,8 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _setup_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
-                        format="%(message)s", stream=sys.stderr)
+    """stderr carries arpctl's own lines; other libraries' only from warnings up."""
+    logging.basicConfig(level=logging.WARNING, format="%(message)s", stream=sys.stderr)
+    log.setLevel(logging.DEBUG if verbose else logging.INFO)
+    # PyOpenGL logs "No OpenGL_accelerate module loaded" when metaworld/mujoco import it
+    logging.getLogger("OpenGL").setLevel(logging.ERROR)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,6 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         # `arpctl ... | head`: the reader left; not an error of ours.
         return 0
+    except OSError as err:
+        # disk full, a read-only folder, a path through a file: the system's reason, in one line
+        if verbose:
+            log.exception("arpctl: error")
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"arpctl: error: {where}{err.strerror or err}", file=sys.stderr)
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":

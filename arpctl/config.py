@@ -8,10 +8,86 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from arpctl.util.errors import UsageError
+from arpctl.util.fieldtypes import first_misfit
+
+
+class ConfigError(UsageError):
+    """A config value of the wrong type or out of its range; `key` is its `section.key`."""
+
+    def __init__(self, key: str, problem: str):
+        self.key, self.problem = key, problem
+        flag = FLAG_OF.get(key)
+        super().__init__(f"--{flag} ({key}): {problem}" if flag else f"{key}: {problem}")
+
+
+@dataclass(frozen=True)
+class Range:
+    """low <= value (< when low_open), value <= high (< when high_open); floats must be finite."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def ok(self, value) -> bool:
+        if isinstance(value, (tuple, list)):
+            return len(value) > 0 and all(self.ok(v) for v in value)
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return self.high is None or (value < self.high if self.high_open else value <= self.high)
+
+    def text(self) -> str:
+        if self.low is None and self.high is None:
+            return "a finite number"
+        if self.low is not None and self.high is not None:
+            return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+        if self.low is not None:
+            return f"{'>' if self.low_open else '>='} {self.low:g}"
+        return f"{'<' if self.high_open else '<='} {self.high:g}"
+
+
+@dataclass(frozen=True)
+class Choice:
+    values: tuple[str, ...]
+
+    def ok(self, value) -> bool:
+        return value in self.values
+
+    def text(self) -> str:
+        return "one of " + ", ".join(self.values)
+
+
+POSITIVE, NON_NEGATIVE, FRACTION = Range(1), Range(0), Range(0.0, 1.0, high_open=True)
+ABOVE_ZERO = Range(0.0, low_open=True)
+
+
+def check_section(cfg) -> None:
+    """Types first (a string where an int belongs), then each field's range (cfg.RANGES)."""
+    prefix = f"{cfg.SECTION}." if cfg.SECTION else ""
+    misfit = first_misfit(cfg)
+    if misfit is not None:
+        name, expected = misfit
+        raise ConfigError(prefix + name, f"expected {expected}, got {getattr(cfg, name)!r}")
+    for name, allowed in cfg.RANGES.items():
+        value = getattr(cfg, name)
+        if not allowed.ok(value):
+            what = allowed.text()
+            if isinstance(value, (tuple, list)) and isinstance(allowed, Range):
+                what = "every value " + what
+            elif isinstance(value, float) and not math.isfinite(value) and allowed != Range():
+                what = "a finite number " + what
+            raise ConfigError(prefix + name, f"expected {what}, got {_shown(value)}")
+
+
+def _shown(value) -> str:
+    return repr(list(value)) if isinstance(value, tuple) else repr(value)
 
 
 @dataclass
@@ -38,23 +114,33 @@ class TokenizerConfig:
     decoder: str = "state-independent"  # state-independent | obs-cond
     obs_dim: int = 0                  # obs embedding size the obs-cond decoder receives
 
+    SECTION: ClassVar[str] = "tokenizer"
+    RANGES: ClassVar[dict] = {
+        "action_dim": POSITIVE, "horizon": POSITIVE, "downsample": POSITIVE, "width": POSITIVE,
+        "encoder_layers": NON_NEGATIVE, "decoder_layers": POSITIVE, "heads": POSITIVE,
+        "conv_kernels": POSITIVE, "conv_strides": POSITIVE, "dropout": FRACTION,
+        "quantizer": Choice(("fsq", "vq", "lfq")), "fsq_levels": Range(2), "vq_codebook_size": Range(2),
+        "vq_dim": POSITIVE, "vq_commitment": Range(0.0), "vq_decay": Range(0.0, 1.0), "lfq_bits": POSITIVE,
+        "lfq_entropy_weight": Range(0.0), "lfq_inv_temperature": ABOVE_ZERO,
+        "decoder": Choice(("state-independent", "obs-cond")), "obs_dim": NON_NEGATIVE,
+    }
+
     def validate(self) -> None:
-        if self.quantizer not in ("fsq", "vq", "lfq"):
-            raise UsageError(f"--quantizer: expected fsq, vq or lfq, got {self.quantizer!r}")
-        if self.decoder not in ("state-independent", "obs-cond"):
-            raise UsageError(f"--decoder: expected state-independent or obs-cond, got {self.decoder!r}")
-        if any(level < 2 for level in self.fsq_levels):
-            raise UsageError(f"--fsq-levels: every level must be >= 2, got {list(self.fsq_levels)}")
+        check_section(self)
         if self.horizon % self.downsample:
-            raise UsageError(f"--horizon {self.horizon} is not divisible by the downsample factor {self.downsample}")
-        total_stride = 1
-        for s in self.conv_strides:
-            total_stride *= s
-        if total_stride != self.downsample:
-            raise UsageError(f"conv_strides {list(self.conv_strides)} multiply to {total_stride}, "
-                             f"expected the downsample factor {self.downsample}")
+            raise ConfigError("tokenizer.horizon", f"{self.horizon} is not divisible by the downsample "
+                                                   f"factor {self.downsample}")
+        if len(self.conv_kernels) != len(self.conv_strides):
+            raise ConfigError("tokenizer.conv_kernels", f"{list(self.conv_kernels)} and conv_strides "
+                                                        f"{list(self.conv_strides)} must have the same length")
+        if math.prod(self.conv_strides) != self.downsample:
+            raise ConfigError("tokenizer.conv_strides", f"{list(self.conv_strides)} multiply to "
+                              f"{math.prod(self.conv_strides)}, expected the downsample factor {self.downsample}")
+        if any(k < s for k, s in zip(self.conv_kernels, self.conv_strides)):
+            raise ConfigError("tokenizer.conv_kernels", f"{list(self.conv_kernels)}: a kernel smaller than its "
+                              f"stride ({list(self.conv_strides)}) would skip actions")
         if self.width % self.heads:
-            raise UsageError(f"width {self.width} is not divisible by heads {self.heads}")
+            raise ConfigError("tokenizer.width", f"{self.width} is not divisible by heads {self.heads}")
 
 
 @dataclass
@@ -66,12 +152,25 @@ class VisionConfig:
     color_jitter: float = 0.1
     shared_cameras: bool = True       # one CNN for every camera
 
+    SECTION: ClassVar[str] = "vision"
+    RANGES: ClassVar[dict] = {"channels": POSITIVE, "visual_dim": POSITIVE, "state_dim_hidden": POSITIVE,
+                              "shift_pixels": NON_NEGATIVE, "color_jitter": Range(0.0)}
+
+    def validate(self) -> None:
+        check_section(self)
+
 
 @dataclass
 class AlignConfig:
     weight: float = 1.0               # lambda; 0 turns alignment off
     temperature: float = 0.1          # tau
     proj_dim: int = 64
+
+    SECTION: ClassVar[str] = "align"
+    RANGES: ClassVar[dict] = {"weight": Range(0.0), "temperature": ABOVE_ZERO, "proj_dim": POSITIVE}
+
+    def validate(self) -> None:
+        check_section(self)
 
 
 @dataclass
@@ -82,6 +181,15 @@ class PriorConfig:
     dropout: float = 0.1
     top_k: int = 0                    # 0 = greedy decoding at inference
     temperature: float = 1.0
+
+    SECTION: ClassVar[str] = "prior"
+    RANGES: ClassVar[dict] = {"dim": POSITIVE, "layers": POSITIVE, "heads": POSITIVE, "dropout": FRACTION,
+                              "top_k": NON_NEGATIVE, "temperature": Range(0.0)}
+
+    def validate(self) -> None:
+        check_section(self)
+        if self.dim % self.heads:
+            raise ConfigError("prior.heads", f"prior.dim {self.dim} is not divisible by {self.heads} heads")
 
 
 @dataclass
@@ -102,15 +210,22 @@ class HeadConfig:
     # greedily generated tokens (the base it refines at inference), or half of each per batch
     base: str = "teacher"             # teacher | generated | mixed
 
+    SECTION: ClassVar[str] = "head"
+    RANGES: ClassVar[dict] = {
+        "name": Choice(("none", "mlp", "irh", "ddpm", "flow")), "hidden": POSITIVE, "layers": POSITIVE,
+        "irh_steps": POSITIVE, "rho_fix": FRACTION, "sigma": ABOVE_ZERO, "step_weights": Choice(("uniform", "mip")),
+        "ddpm_train_steps": POSITIVE, "ddpm_infer_steps": POSITIVE, "flow_steps": POSITIVE,
+        "lambda_k": Range(0.0), "lambda_t0": Range(), "base": Choice(("teacher", "generated", "mixed")),
+    }
+
     def validate(self) -> None:
-        if self.name not in ("none", "mlp", "irh", "ddpm", "flow"):
-            raise UsageError(f"--head: expected none, mlp, irh, ddpm or flow, got {self.name!r}")
-        if self.irh_steps < 1:
-            raise UsageError(f"--irh-steps: expected >= 1, got {self.irh_steps}")
-        if self.base not in ("teacher", "generated", "mixed"):
-            raise UsageError(f"--head-base: expected teacher, generated or mixed, got {self.base!r}")
-        if not 0.0 <= self.rho_fix < 1.0:
-            raise UsageError(f"rho_fix: expected 0 <= rho_fix < 1, got {self.rho_fix}")
+        check_section(self)
+        if self.ddpm_infer_steps > self.ddpm_train_steps:
+            raise ConfigError("head.ddpm_infer_steps", f"expected at most head.ddpm_train_steps "
+                                                       f"({self.ddpm_train_steps}), got {self.ddpm_infer_steps}")
+
+
+PRECISIONS = ("auto", "bf16", "fp16", "fp32")
 
 
 @dataclass
@@ -144,9 +259,17 @@ class TrainConfig:
     # seeds, same run: 4 succeeded 75%, 8 succeeded 50%: closing the loop sooner corrects drift)
     execute_steps: int = 4
 
+    SECTION: ClassVar[str] = "train"
+    RANGES: ClassVar[dict] = {
+        "seed": NON_NEGATIVE, "history": POSITIVE, "batch_size": POSITIVE, "tokenizer_epochs": POSITIVE,
+        "policy_epochs": POSITIVE, "lr": ABOVE_ZERO, "policy_lr": ABOVE_ZERO, "weight_decay": Range(0.0),
+        "min_lr_ratio": Range(0.0, 1.0), "grad_clip": Range(0.0), "val_episodes": NON_NEGATIVE,
+        "precision": Choice(PRECISIONS), "threads": NON_NEGATIVE, "steps_per_epoch": NON_NEGATIVE,
+        "eval_every": NON_NEGATIVE, "eval_episodes": POSITIVE, "execute_steps": POSITIVE,
+    }
+
     def validate(self) -> None:
-        if self.precision not in PRECISIONS:
-            raise UsageError(f"--precision: expected {', '.join(PRECISIONS)}, got {self.precision!r}")
+        check_section(self)
 
     @staticmethod
     def upgrade(data: dict) -> dict:
@@ -161,9 +284,6 @@ class TrainConfig:
         old = data.pop("bf16")
         data.setdefault("precision", "auto" if old is True else legacy_bf16(old))
         return data
-
-
-PRECISIONS = ("auto", "bf16", "fp16", "fp32")
 
 
 def legacy_bf16(value) -> str:
@@ -190,19 +310,19 @@ class RunConfig:
     head: HeadConfig = field(default_factory=HeadConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    SECTION: ClassVar[str] = ""  # its own keys are top-level: stage, policy
+    RANGES: ClassVar[dict] = {"stage": Choice(("tokenizer", "policy", "all")), "policy": Choice(POLICIES)}
+
     def validate(self) -> None:
-        self.tokenizer.validate()
-        self.head.validate()
-        self.train.validate()
-        if self.stage not in ("tokenizer", "policy", "all"):
-            raise UsageError(f"--stage: expected tokenizer, policy or all, got {self.stage!r}")
-        if self.policy not in POLICIES:
-            raise UsageError(f"--policy: expected {' or '.join(POLICIES)}, got {self.policy!r}")
+        """Every value's type and range, then what must agree across sections: UsageError (ConfigError)."""
+        check_section(self)
+        for section in (self.tokenizer, self.vision, self.align, self.prior, self.head, self.train):
+            section.validate()
         if self.policy == "bc" and self.stage == "tokenizer":
             raise UsageError("--policy bc has no tokenizer: --stage tokenizer does not apply")
         if self.train.execute_steps > self.tokenizer.horizon:
-            raise UsageError(f"--execute-steps {self.train.execute_steps} exceeds the chunk length "
-                             f"{self.tokenizer.horizon}")
+            raise ConfigError("train.execute_steps", f"{self.train.execute_steps} exceeds the chunk length "
+                                                     f"(--horizon) {self.tokenizer.horizon}")
 
 
 # `arpctl train` flag (argparse dest) -> (config section, key); the command gives them None defaults,
@@ -226,6 +346,8 @@ FLAGS = {
     "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),
     "precision": ("train", "precision"),
 }
+FLAG_OF = {f"{section}.{key}": flag.replace("_", "-") for flag, (section, key) in FLAGS.items()}
+FLAG_OF.update({"stage": "stage", "policy": "policy"})
 # options that may change when a run is resumed: they do not change what is learned
 # (the precision changes how fast, and the last float digits)
 RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads", "train.precision"}
@@ -235,19 +357,24 @@ def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(cls, data: dict):
-    """Rebuild a (nested) config dataclass; unknown keys are an error, tuples come back as tuples."""
+def from_dict(cls, data: dict, prefix: str = ""):
+    """Rebuild a (nested) config dataclass; unknown keys are an error, tuples come back as tuples.
+
+    Types and ranges are validate()'s job; this only refuses what cannot be a config at all.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(prefix.rstrip(".") or "config", f"expected a JSON object, got {data!r}")
     kwargs = {}
     if hasattr(cls, "upgrade"):
         data = cls.upgrade(data)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key, value in data.items():
         if key not in fields:
-            raise UsageError(f"config: unknown key {cls.__name__}.{key}")
+            raise ConfigError(f"{prefix}{key}", "unknown key")
         default = getattr(cls(), key)
         if dataclasses.is_dataclass(default):
-            value = from_dict(type(default), value)
-        elif isinstance(default, tuple):
+            value = from_dict(type(default), value, f"{prefix}{key}.")
+        elif isinstance(default, tuple) and isinstance(value, list):
             value = tuple(value)
         kwargs[key] = value
     return cls(**kwargs)
@@ -287,10 +414,12 @@ def apply_override(cfg: Any, assignment: str) -> None:
         if not isinstance(value, list):
             raise UsageError(f"--set {path}: expected a list like [8,5,5,5], got {raw!r}")
         value = tuple(value)
-    elif isinstance(current, (int, float)) and not isinstance(current, bool):
+    elif isinstance(current, (int, float)):
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             raise UsageError(f"--set {path}: expected a number, got {raw!r}")
-        value = type(current)(value) if isinstance(current, float) or float(value).is_integer() else value
+        if isinstance(current, int) and not float(value).is_integer():
+            raise UsageError(f"--set {path}: expected an integer, got {raw!r}")
+        value = type(current)(value)
     elif isinstance(current, str):
         value = raw
     setattr(target, key, value)

@@ -114,22 +114,31 @@ def test_plan_lines_run_as_printed(spec, tmp_path, capsys):
     out = tmp_path / "planned"
     assert main(ablate_args(spec, out, "--plan")) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert len(lines) == 4 and {line["wave"] for line in lines} == {0, 1}
+    assert not out.exists()  # --plan runs nothing: no demos collected, no folder written
+    assert [line["wave"] for line in lines] == [0, 1, 2, 1, 2] and lines[0]["cell"] == "prepare"
     assert all(line["finished"] is False for line in lines)
 
-    # before anything ran, the table shows every cell as missing, never as zero
-    assert main(["ablate", "table", str(out), "--format", "csv"]) == 0
-    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
-    assert len(rows) == 2
-    assert all(row[f"{TASK} mean"] == "" and row[f"{TASK} n"] == "0" for row in rows)
+    # one thread per child: on a loaded machine, torch's default thread pool can stall for minutes
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="1")
 
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
-    for wave in (0, 1):
+    def run_wave(wave):
         for line in lines:
             if line["wave"] == wave:
                 done = subprocess.run(["bash", "-c", line["command"]], env=env, capture_output=True, text=True,
                                       timeout=600)
                 assert done.returncode == 0, done.stderr[-2000:]
+
+    run_wave(0)  # the folder and its demos, no training
+    assert (out / "data" / TASK / "meta" / "info.json").is_file() and not (out / "cells").exists()
+    # before any cell ran, the table shows every cell as missing, never as zero
+    assert main(["ablate", "table", str(out), "--format", "csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert len(rows) == 2
+    assert all(row[f"{TASK} mean"] == "" and row[f"{TASK} n"] == "0" for row in rows)
+    assert main(ablate_args(spec, out, "--plan")) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[0])["finished"] is True
+    run_wave(1)
+    run_wave(2)
     assert main(["ablate", "table", str(out), "--format", "csv"]) == 0
     rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
     assert [r["variant"] for r in rows] == ["MLP", "IRH"]

@@ -73,9 +73,17 @@ def test_existing_output_needs_force(tmp_path, capsys):
     assert main(["convert", "libero", str(path), "--out", str(out)]) == 1
     assert "already exists (use --force" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "mine"
-    assert main(["convert", "libero", str(path), "--out", str(out), "--force"]) == 0
+    # --force replaces only what arpctl wrote: a folder of the user's is kept
+    assert main(["convert", "libero", str(path), "--out", str(out), "--force"]) == 1
+    assert "not an arpctl dataset" in capsys.readouterr().err
+    assert (out / "keep.txt").read_text() == "mine"
+    (out / "keep.txt").unlink()  # an empty folder is free
+    assert main(["convert", "libero", str(path), "--out", str(out)]) == 0
     assert "wrote 1 episodes, 3 frames" in capsys.readouterr().out
-    assert not (out / "keep.txt").exists() and (out / "meta" / "info.json").is_file()
+    (out / "meta" / "mine.txt").write_text("added by hand")
+    assert main(["convert", "libero", str(path), "--out", str(out), "--force"]) == 0
+    assert not (out / "meta" / "mine.txt").exists() and (out / "meta" / "info.json").is_file()
+    assert leftovers(tmp_path) == []
 
 
 @pytest.mark.parametrize("kwargs, name, needle", [

@@ -194,15 +194,20 @@ def evaluation_sample(seed: int, records: list[dict]):
     return episode_sample(seed, rebuilt, paired=False)
 
 
-def plan_lines(cells: list[Cell]) -> list[dict]:
-    """One JSON-able record per cell; wave 1 cells need their wave 0 owner finished first."""
-    lines = []
+PREPARE = "prepare"  # the plan's first line: write the ablation folder, collect its demos
+
+
+def plan_lines(cells: list[Cell], prepare: list[str], prepared: bool) -> list[dict]:
+    """One JSON-able record per step, in waves: wave 0 `prepare` (the ablation folder and its data),
+    wave 1 the cells that train a Stage I, wave 2 the cells that reuse one (after their owner)."""
+    lines = [{"cell": PREPARE, "wave": 0, "after": None, "finished": prepared,
+              "command": " ".join(shlex.quote(a) for a in prepare)}]
     for cell in cells:
         commands = [cell.train_command()]
         if cell.eval_command():
             commands.append(cell.eval_command() + [">", str(cell.folder / OFFLINE)])
-        lines.append({"cell": cell.id, "wave": 0 if cell.tokenizer_from is None else 1,
-                      "after": None if cell.tokenizer_from is None else
+        lines.append({"cell": cell.id, "wave": 1 if cell.tokenizer_from is None else 2,
+                      "after": PREPARE if cell.tokenizer_from is None else
                       next(c.id for c in cells if c.folder == cell.tokenizer_from),
                       "finished": cell_finished(cell),
                       "command": " && ".join(" ".join(shlex.quote(a) if a != ">" else a for a in cmd)
@@ -318,26 +323,31 @@ def load_plan(root: Path) -> Plan:
     return Plan.from_dict(read_json(path))
 
 
-def save_plan(root: Path, plan: Plan) -> Plan:
-    """Store the plan, or check it against the stored one; returns the plan the folder now holds.
+def check_plan(root: Path, plan: Plan) -> tuple[Plan, bool]:
+    """(the plan `root` holds once `plan` is saved there, whether it holds that already); writes nothing.
 
     A plan that only adds baselines to a stored one extends it (its cells are new folders, the
-    others stay valid); one that omits stored baselines keeps them.
+    others stay valid); one that omits stored baselines keeps them. Any other difference is refused.
     """
     path = root / MANIFEST
-    if path.is_file():
-        old = Plan.from_dict(read_json(path))
-        merged = Plan(**{**plan.to_dict(), "columns": plan.columns,
-                         "baselines": list(dict.fromkeys(old.baselines + plan.baselines))})
-        if {**old.to_dict(), "baselines": []} != {**plan.to_dict(), "baselines": []}:
-            raise UsageError(f"{root}: holds an ablation with other options ({old.table}, {old.seeds} seeds, "
-                             f"budget {old.budget}); use another --out, or --force to start again")
-        if merged.baselines != old.baselines:
-            atomic_write_json(path, merged.to_dict())
-        return merged
-    root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(path, plan.to_dict())
-    return plan
+    if not path.is_file():
+        return plan, False
+    old = Plan.from_dict(read_json(path))
+    if {**old.to_dict(), "baselines": []} != {**plan.to_dict(), "baselines": []}:
+        raise UsageError(f"{root}: holds an ablation with other options ({old.table}, {old.seeds} seeds, "
+                         f"budget {old.budget}); use another --out, or --force to start again")
+    merged = Plan(**{**plan.to_dict(), "columns": plan.columns,
+                     "baselines": list(dict.fromkeys(old.baselines + plan.baselines))})
+    return merged, merged.to_dict() == old.to_dict()
+
+
+def save_plan(root: Path, plan: Plan) -> Plan:
+    """Store the plan (see check_plan); returns the plan the folder now holds."""
+    merged, stored = check_plan(root, plan)
+    if not stored:
+        root.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(root / MANIFEST, merged.to_dict())
+    return merged
 
 
 def load_ablation(root: Path) -> tuple[Plan, AblationSpec, list[Cell]]:
@@ -350,7 +360,7 @@ def describe_failures(failed: list[str]) -> str:
     return f"{len(failed)} cell(s) failed: {', '.join(failed[:5])}" + (" ..." if len(failed) > 5 else "")
 
 
-def dump_plan(cells: list[Cell], stream=None) -> None:
+def dump_plan(cells: list[Cell], prepare: list[str], prepared: bool, stream=None) -> None:
     stream = stream or sys.stdout
-    for line in plan_lines(cells):
+    for line in plan_lines(cells, prepare, prepared):
         stream.write(json.dumps(line) + "\n")

@@ -8,10 +8,11 @@ import shutil
 import sys
 from pathlib import Path
 
-from arpctl.ablate.cells import (Column, Plan, build_cells, describe_failures, dump_plan, load_ablation,
-                             run_cells, save_plan, table_of)
+from arpctl.ablate.cells import (Cell, Column, Plan, build_cells, check_plan, describe_failures, dump_plan,
+                                 load_ablation, run_cells, save_plan, table_of)
 from arpctl.ablate.specs import check_baselines, list_specs, load_spec
 from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.outpath import ABLATION, check_not_an_input, check_writable, is_free
 
 log = logging.getLogger("arpctl")
 
@@ -56,14 +57,61 @@ def _columns(args: argparse.Namespace, root: Path) -> list[Column]:
     raise UsageError("ablate: give --dataset D... or --task T...")
 
 
+def _prepare_command(args: argparse.Namespace) -> list[str]:
+    """The `arpctl ablate` line that writes this ablation's folder and collects its demos (plan wave 0)."""
+    source = ["--dataset", *(str(Path(d).resolve()) for d in args.dataset)] if args.dataset else ["--task", *args.task]
+    return ["arpctl", "ablate", args.table, *source, "--out", str(args.out), "--seeds", str(args.seeds),
+            "--budget", args.budget, *_options(args), "--episodes", str(args.episodes),
+            "--image-size", str(args.image_size), *(["--offline"] if args.offline else []),
+            *(f"--baseline={name}" for name in args.baseline), *(["--force"] if args.force else []),
+            "--prepare", "--no-progress"]
+
+
+def _to_collect(columns: list[Column], args: argparse.Namespace) -> list[Column]:
+    return [c for c in columns if args.task and not Path(c.dataset, "meta", "info.json").is_file()]
+
+
+def check_cell_options(cells: list[Cell]) -> None:
+    """Each cell's `arpctl train` options as the config they make, validated before any demo or cell runs."""
+    from arpctl.config import FLAGS, RunConfig, apply_override
+
+    for args in dict.fromkeys(tuple(cell.train_args) for cell in cells):
+        flags, sets, i = [], [], 0
+        while i < len(args):
+            name, has_value, value = args[i].partition("=")
+            dest = name[2:].replace("-", "_")
+            if name == "--set" or dest in FLAGS:
+                value = value if has_value else args[i + 1]
+                i += 1 if has_value else 2
+                if name == "--set":
+                    sets.append(value)
+                else:
+                    section, key = FLAGS[dest]
+                    listed = isinstance(getattr(getattr(RunConfig(), section), key), tuple)
+                    flags.append(f"{section}.{key}=" + (f"[{value}]" if listed else value))
+            else:
+                i += 1  # a switch such as --no-progress
+        cfg = RunConfig()
+        for assignment in flags + sets:  # as `arpctl train` applies them: flags, then --set
+            apply_override(cfg, assignment)
+        cfg.validate()
+
+
+def _check_folder(root: Path, force: bool) -> None:
+    """--out is an ablation folder (reused, or replaced with --force), or free."""
+    check_writable(root)
+    if not is_free(root) and not ABLATION.written_by_arpctl(root):
+        raise ArpctlError(f"{root}: exists and is not an arpctl ablation folder (no {ABLATION.marker}); "
+                          f"use another --out" + (" (--force replaces only ablation folders)" if force else ""))
+
+
 def _collect(columns: list[Column], args: argparse.Namespace) -> None:
     from arpctl.sources.metaworld import collect_metaworld
 
-    for column in columns:
-        if not Path(column.dataset, "meta", "info.json").is_file():
-            log.info("collecting %d scripted demos of %s", args.episodes, column.name)
-            collect_metaworld([column.name], args.episodes, column.dataset, seed=0, image_size=args.image_size,
-                              progress=not args.no_progress)
+    for column in _to_collect(columns, args):
+        log.info("collecting %d scripted demos of %s", args.episodes, column.name)
+        collect_metaworld([column.name], args.episodes, column.dataset, seed=0, image_size=args.image_size,
+                          progress=not args.no_progress)
 
 
 def print_table(plan: Plan, spec, cells, fmt: str) -> None:
@@ -118,20 +166,37 @@ def ablate_from_args(args: argparse.Namespace) -> int:
         raise UsageError(f"ablate {args.table}: --out DIR is required")
     if args.seeds < 1 or args.jobs < 1:
         raise UsageError("--seeds and --jobs must be at least 1")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes: expected >= 1, got {args.episodes}")
+    if args.image_size < 8 or args.image_size % 2:
+        raise UsageError(f"--image-size: expected an even number >= 8, got {args.image_size}")
+    if args.plan and args.prepare:
+        raise UsageError("--plan and --prepare conflict: --plan runs nothing, --prepare writes the folder")
     if args.table.endswith(".toml"):
         args.table = str(Path(args.table).resolve())  # cells reload the spec from the manifest
     spec = load_spec(args.table)
     baselines = check_baselines([*spec.baselines, *args.baseline], "--baseline")
     root = Path(args.out)
-    if args.force and root.exists() and not args.plan:
-        shutil.rmtree(root)
+    # every check that can refuse comes before anything is written, collected or deleted
+    check_not_an_input(root, args.dataset or [])
+    _check_folder(root, args.force)
     columns = _columns(args, root)
-    plan = save_plan(root, Plan(args.table, columns, args.seeds, args.budget, _options(args), baselines))
+    plan = Plan(args.table, columns, args.seeds, args.budget, _options(args), baselines)
+    stored = False
+    if not args.force:  # --force starts again: what the folder holds does not count
+        plan, stored = check_plan(root, plan)
     cells = build_cells(plan, spec, root)
-    if args.task:
-        _collect(columns, args)  # with --plan too: the printed commands train on these datasets
-    if args.plan:
-        dump_plan(cells)
+    check_cell_options(cells)
+    if args.plan:  # runs nothing: the first printed line (--prepare) writes the folder and collects
+        dump_plan(cells, _prepare_command(args), stored and not _to_collect(columns, args))
+        return 0
+    if args.force and not is_free(root):
+        log.info("%s: --force: deleting the ablation to start again", root)
+        shutil.rmtree(root)
+    plan = save_plan(root, plan)
+    _collect(columns, args)
+    if args.prepare:
+        log.info("%s: prepared (%d cells planned)", root, len(cells))
         return 0
     failed = run_cells(cells, args.jobs, progress=not args.no_progress)
     print_table(plan, spec, cells, args.format)

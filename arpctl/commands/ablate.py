@@ -47,7 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "cloning, `arpctl train --policy bc`); never the best, still tested against it")
     p.add_argument("--jobs", type=int, default=1, help="cells trained in parallel processes [1]")
     p.add_argument("--plan", action="store_true",
-                   help="print one JSON line per cell (its exact commands) and run nothing")
+                   help="print one JSON line per step (its exact command, its wave) and run or write nothing")
+    p.add_argument("--prepare", action="store_true",
+                   help="write the ablation folder and collect its demos, train nothing (the plan's first step)")
     p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown", help="[markdown]")
     p.add_argument("--plot", action="store_true", help="training curves of every cell; for core also a t-SNE figure")
     p.add_argument("--force", action="store_true", help="delete an existing --out and start again")

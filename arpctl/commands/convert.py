@@ -48,10 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from arpctl.data.lerobot import write_dataset
-    from arpctl.util.fsutil import check_output_free
+    from arpctl.util.outpath import DATASET, guard_output
     from arpctl.util.output import print_json
 
-    check_output_free(args.out, args.force)  # before minutes of reading, not after
+    inputs = args.files if args.source == "libero" else [*args.bags, args.recipe]
+    guard_output(args.out, DATASET, args.force, inputs)  # before minutes of reading, not after
     if args.source == "libero":
         summary = _libero(args, write_dataset)
     else:

@@ -53,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
         budget="small", tokenizer_epochs=args.tokenizer_epochs, policy_epochs=args.policy_epochs,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, set=[],
         episodes=args.episodes, image_size=args.image_size, offline=False, jobs=args.jobs, plan=False,
-        format=args.format, plot=True, force=args.force, no_progress=args.no_progress, baseline=args.baseline)
+        prepare=False, format=args.format, plot=True, force=args.force, no_progress=args.no_progress,
+        baseline=args.baseline)
     code = ablate_from_args(ablate_args)
     if args.format == "markdown":  # the other formats carry the intervals themselves
         print_differences(out)

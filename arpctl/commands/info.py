@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 HELP = "describe a dataset or a run folder"
@@ -20,20 +19,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def describe_dataset(root: Path) -> dict:
     """Episodes, frames, fps, features with shapes, tasks, and a stats summary."""
-    import pyarrow.parquet as pq
-
-    from arpctl.data.reader import load_info
-    from arpctl.util.errors import DataError
+    from arpctl.data.checks import read_stats
+    from arpctl.data.episode import ACTION, STATE
+    from arpctl.data.reader import load_info, read_tasks
+    from arpctl.util.fsutil import read_json
 
     info = load_info(root)
-    tasks_path = root / "meta" / "tasks.parquet"
-    if not tasks_path.is_file():
-        raise DataError(f"{tasks_path}: missing")
-    table = pq.read_table(tasks_path)
-    name = "task" if "task" in table.column_names else "__index_level_0__"
-    by_index = dict(zip(table.column("task_index").to_pylist(), table.column(name).to_pylist()))
-    stats_path = root / "meta" / "stats.json"
-    stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    tasks = read_tasks(root)
+    dims = {k: f["shape"][0] for k, f in info["features"].items() if k in (ACTION, STATE)}
+    stats = {k: {s: v.tolist() for s, v in values.items()} for k, values in read_stats(root, dims).items()}
     summary = {
         k: {s: stats[k][s] for s in ("mean", "std", "min", "max") if s in stats[k]}
         for k, f in info["features"].items() if k in stats and f["dtype"] not in ("video", "image")
@@ -48,9 +42,9 @@ def describe_dataset(root: Path) -> dict:
         "frames": info["total_frames"],
         "fps": info["fps"],
         "features": {k: {"dtype": f["dtype"], "shape": f["shape"]} for k, f in info["features"].items()},
-        "tasks": [by_index[i] for i in sorted(by_index)],
+        "tasks": tasks,
         "stats": summary,
-        "provenance": json.loads(provenance_path.read_text()) if provenance_path.is_file() else None,
+        "provenance": read_json(provenance_path) if provenance_path.is_file() else None,
     }
 
 

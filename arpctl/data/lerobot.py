@@ -23,6 +23,7 @@ from arpctl.data.stats import ImageStats, to_json, vector_stats
 from arpctl.data.video import VideoWriter
 from arpctl.util.errors import DataError
 from arpctl.util.fsutil import atomic_dir, atomic_write_json
+from arpctl.util.outpath import DATASET
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -32,7 +33,7 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 TASKS_PATH = "meta/tasks.parquet"
-PROVENANCE_PATH = "meta/arpctl_provenance.json"
+PROVENANCE_PATH = DATASET.marker  # its presence is what lets --force replace a dataset
 
 # The per-frame columns LeRobot adds to every dataset.
 DEFAULT_FEATURES = {
@@ -57,7 +58,7 @@ def write_dataset(episodes: Iterable[Episode], out: str | os.PathLike, *, fps: f
     Raises DataError naming the episode and field on NaN/inf or inconsistent shapes.
     """
     out = Path(out)
-    with atomic_dir(out, force=force) as tmp:
+    with atomic_dir(out, force=force, kind=DATASET) as tmp:
         writer = _Writer(tmp, fps, robot_type, data_files_size_in_mb, video_files_size_in_mb)
         try:
             for episode in episodes:

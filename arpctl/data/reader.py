@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from arpctl.data.checks import check_info, read_stats
 from arpctl.data.episode import ACTION, IMAGE_PREFIX, STATE
 from arpctl.data.lerobot import DEFAULT_FEATURES
-from arpctl.data.stats import from_json
 from arpctl.data.video import decode_video
 from arpctl.util.errors import DataError
 
@@ -38,9 +38,12 @@ def load_info(root: str | os.PathLike) -> dict:
         info = json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise DataError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
+    if not isinstance(info, dict):
+        raise DataError(f"{path}: expected a JSON object")
     for key in REQUIRED_INFO:
         if key not in info:
             raise DataError(f"{path}: field '{key}' missing")
+    check_info(info, path)
     if info["codebase_version"] != "v3.0":
         raise DataError(f"{path}: codebase_version is {info['codebase_version']!r}, expected 'v3.0'")
     return info
@@ -148,15 +151,12 @@ class ChunkDataset:
         self.horizon, self.history = int(horizon), int(history)
         self.info = info = load_info(self.root)
         self._read_features(info["features"])
-        self.fps = float(info["fps"])
-        if not (np.isfinite(self.fps) and self.fps > 0):
-            raise DataError(f"{self.root / 'meta/info.json'}: fps is {info['fps']!r}, expected a positive number")
+        self.fps = float(info["fps"])  # a number > 0 (load_info checked it)
 
         self._load_frames()
         self._load_episodes()
         self.tasks = self._load_tasks()
-        stats_path = self.root / "meta" / "stats.json"
-        self.stats = from_json(json.loads(stats_path.read_text())) if stats_path.is_file() else {}
+        self.stats = read_stats(self.root, {ACTION: self.action_dim, STATE: self.state_dim})
         cache = self._cache_folder(cache_dir) if self.cameras else None
         self._images = {camera: self._frame_cache(key, camera, cache / f"{camera}.u8")
                         for key, camera in zip(self.camera_keys, self.cameras)}

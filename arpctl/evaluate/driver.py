@@ -74,9 +74,25 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
     return 0
 
 
+def check_eval_options(args: argparse.Namespace, horizon: int | None = None) -> None:
+    """Usage errors before any rollout (0 actions executed per plan would re-plan forever).
+
+    `horizon`: the run's chunk length, once the run is read."""
+    if args.episodes < 1:
+        raise UsageError(f"--episodes: expected >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise UsageError(f"--seed: expected >= 0, got {args.seed}")
+    steps = args.execute_steps
+    if steps is not None and (steps < 1 or (horizon is not None and steps > horizon)):
+        expected = f"1..{horizon} (the run's chunk length)" if horizon is not None else ">= 1"
+        raise UsageError(f"--execute-steps: expected {expected}, got {steps}")
+
+
 def evaluate_run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run)
+    check_eval_options(args)
     cfg, meta, policy = load_finished_policy(run_dir)
+    check_eval_options(args, cfg.tokenizer.horizon)
     if args.dataset:
         return evaluate_offline(args, run_dir, cfg, meta, policy)
     return evaluate_in_metaworld(args, run_dir, cfg, meta, policy)

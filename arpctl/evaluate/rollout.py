@@ -55,6 +55,8 @@ class ObservationWindow:
 
 def run_episode(policy, env, task_index: int, seed: int, execute_steps: int,
                 generator: torch.Generator | None = None, record_video: bool = False) -> dict:
+    if execute_steps < 1:
+        raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")  # 0 would re-plan forever
     cameras = policy.meta.cameras
     window = ObservationWindow(policy.cfg.train.history, cameras)
     obs = env.reset(seed=seed)

@@ -12,7 +12,6 @@ import os
 import time
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -133,7 +132,7 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
     Returns the writer's summary plus failed (per task), seconds and demos_per_s.
     """
     from arpctl.data.lerobot import write_dataset
-    from arpctl.util.fsutil import check_output_free
+    from arpctl.util.outpath import DATASET, guard_output
     from arpctl.util.progress import Progress
 
     tasks = [tasks] if isinstance(tasks, str) else list(dict.fromkeys(tasks))
@@ -143,7 +142,7 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
         expert_policy(task)  # a bad name fails here, before anything is written
     if episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {episodes}")
-    check_output_free(Path(out), force)
+    guard_output(out, DATASET, force)
 
     record = CollectLog()
     start = time.monotonic()

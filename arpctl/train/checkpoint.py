@@ -50,26 +50,45 @@ def save_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Opti
     """
     with atomic_dir(folder, force=True) as tmp:
         weights = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-        save_file(weights, str(tmp / "model.safetensors"))
+        _write_tensors(weights, tmp / "model.safetensors", folder)
         meta = dict(state)
         if optimizer is not None:
             tensors, skeleton = _flatten_optimizer(optimizer)
-            save_file(tensors, str(tmp / "optimizer.safetensors"))
+            _write_tensors(tensors, tmp / "optimizer.safetensors", folder)
             meta["optimizer"] = skeleton
         if save_rng:
-            save_file({"torch": torch.get_rng_state()}, str(tmp / "rng.safetensors"))
+            _write_tensors({"torch": torch.get_rng_state()}, tmp / "rng.safetensors", folder)
         (tmp / "state.json").write_text(json.dumps(meta, indent=1))
+
+
+def _write_tensors(tensors: dict[str, torch.Tensor], path: Path, folder: Path) -> None:
+    try:
+        save_file(tensors, str(path))
+    except Exception as err:  # safetensors' own error type, a full disk included
+        raise ArpctlError(f"{folder / path.name}: cannot write ({_first_line(err)})") from None
+
+
+def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise ArpctlError(f"{path}: missing (is this a finished stage of an arpctl run?)")
+    try:
+        return load_file(str(path))
+    except Exception as err:  # safetensors raises its own error types on corrupt files
+        raise ArpctlError(f"{path}: not a readable safetensors file ({_first_line(err)})") from None
+
+
+def _first_line(err: BaseException) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
 def load_weights(folder: Path, model: torch.nn.Module, strict: bool = True) -> None:
     path = Path(folder) / "model.safetensors"
-    if not path.is_file():
-        raise ArpctlError(f"{path}: missing (is this a finished stage of an arpctl run?)")
+    weights = _read_tensors(path)
     try:
-        weights = load_file(str(path))
-    except Exception as err:  # safetensors raises its own error types on corrupt files
-        raise ArpctlError(f"{path}: not a readable safetensors file ({err})") from None
-    missing, unexpected = model.load_state_dict(weights, strict=False)
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+    except RuntimeError as err:  # a tensor of another shape: the config no longer matches the weights
+        raise ArpctlError(f"{path}: weights do not fit the model described by the run's config.json "
+                          f"({_first_line(err).rstrip(':.')})") from None
     if strict and (missing or unexpected):
         raise ArpctlError(f"{path}: weights do not fit the model (missing {missing[:3]}, "
                           f"unexpected {unexpected[:3]}); was the run made with other options?")
@@ -79,20 +98,48 @@ def load_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Opti
     """Restore a stage checkpoint in place; returns its state.json (without the optimizer skeleton)."""
     folder = Path(folder)
     load_weights(folder, model)
-    state = read_json(folder / "state.json")
+    state = _read_state(folder / "state.json")
     skeleton = state.pop("optimizer", None)
     if optimizer is not None and skeleton is not None:
-        _restore_optimizer(optimizer, load_file(str(folder / "optimizer.safetensors")), skeleton)
+        path = folder / "optimizer.safetensors"
+        tensors = _read_tensors(path)
+        try:
+            _restore_optimizer(optimizer, tensors, skeleton)
+        except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as err:
+            raise ArpctlError(f"{path}: does not fit the model's optimizer ({_first_line(err)})") from None
     if (folder / "rng.safetensors").is_file():
-        torch.set_rng_state(load_file(str(folder / "rng.safetensors"))["torch"])
+        path = folder / "rng.safetensors"
+        tensors = _read_tensors(path)
+        try:
+            torch.set_rng_state(tensors["torch"])
+        except (KeyError, TypeError, RuntimeError) as err:
+            raise ArpctlError(f"{path}: not a torch RNG state ({_first_line(err)})") from None
+    return state
+
+
+# state.json fields every reader relies on
+STATE_FIELDS = {"epoch": int, "step": int, "done": bool}
+
+
+def _read_state(path: Path) -> dict:
+    state = read_json(path)
+    if not isinstance(state, dict):
+        raise ArpctlError(f"{path}: expected a JSON object")
+    for key, kind in STATE_FIELDS.items():
+        if key not in state:
+            raise ArpctlError(f"{path}: field '{key}' missing")
+        value = state[key]
+        if not isinstance(value, kind) or (kind is int and (isinstance(value, bool) or value < 0)):
+            raise ArpctlError(f"{path}: field '{key}': expected "
+                              f"{'true or false' if kind is bool else 'an integer >= 0'}, got {value!r}")
     return state
 
 
 def stage_state(folder: Path) -> dict | None:
-    """state.json of a stage checkpoint, or None when there is none yet."""
+    """state.json of a stage checkpoint (checked), or None when there is none yet."""
     path = Path(folder) / "state.json"
     if not path.is_file():
         return None
-    state = read_json(path)
+    state = _read_state(path)
     state.pop("optimizer", None)
     return state

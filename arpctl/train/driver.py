@@ -20,9 +20,11 @@ from arpctl import __version__
 from arpctl.config import FLAGS, RESUMABLE, RunConfig, apply_override, to_dict
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json
+from arpctl.util.outpath import RUN, check_not_an_input, check_writable
 from arpctl.util.output import print_json
 from arpctl.train.devices import resolve_precision
 from arpctl.train.run_folder import CONFIG, describe_run, format_run, load_tokenizer, read_run_config, stage_done
+from arpctl.train.run_guard import COPY, FINGERPRINT, RunFolder, check_same_dataset, holds_run_files
 
 log = logging.getLogger("arpctl")
 
@@ -85,44 +87,77 @@ def _check_data(cfg: RunConfig, meta) -> None:
                             else "--decoder obs-cond needs them"))
 
 
-def _prepare_run_dir(run_dir: Path, args, cfg: RunConfig, meta) -> RunConfig:
-    """Create, reuse (--resume, --stage policy) or replace (--force) the run folder; returns the config to use."""
-    if run_dir.exists() and args.force:
-        shutil.rmtree(run_dir)
+def _on_top(run_dir: Path, args) -> bool:
+    """--stage policy on the finished tokenizer of this run folder."""
+    return args.stage == "policy" and stage_done(run_dir, "tokenizer") and not (run_dir / "policy").exists()
+
+
+def _check_out(run_dir: Path, args) -> None:
+    """What --out holds must fit --resume, --stage policy or --force; checked before the data is read,
+    and again under the run's lock."""
+    check_writable(run_dir)
     if (run_dir / CONFIG).is_file():
-        saved_cfg, saved_meta, doc = read_run_config(run_dir)
-        on_top = args.stage == "policy" and stage_done(run_dir, "tokenizer") and not (run_dir / "policy").exists()
-        if not (args.resume or on_top):
+        if args.force and not RUN.written_by_arpctl(run_dir):
+            raise ArpctlError(f"{run_dir}: its {CONFIG} was not written by arpctl; --force replaces only arpctl runs")
+        if not (args.force or args.resume or _on_top(run_dir, args)):
             raise ArpctlError(f"{run_dir}: already a run (use --resume to continue it, --force to start again)")
-        if saved_meta.action_dim != meta.action_dim:
-            raise ArpctlError(f"{cfg.dataset}: action dimension {meta.action_dim} does not match the run's "
-                              f"{saved_meta.action_dim} ({run_dir})")
-        # on top of a finished tokenizer only Stage I must agree; a resumed run must agree in full
-        sections = STAGE_ONE_SECTIONS if on_top and not args.resume else tuple(doc["config"])
-        diffs = _config_differences({k: v for k, v in doc["config"].items() if k in sections},
-                                    {k: v for k, v in to_dict(cfg).items() if k in sections},
-                                    frozenset(RESUMABLE) | {"stage", "dataset"})
-        if diffs:
-            raise UsageError(f"{run_dir}: options differ from the run's config: {'; '.join(diffs)}")
-        return cfg
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise ArpctlError(f"{run_dir}: exists and is not an arpctl run (use --force to replace it)")
-    if args.stage == "policy" and not args.tokenizer_from:
+    elif holds_run_files(run_dir):
+        raise ArpctlError(f"{run_dir}: exists and is not an arpctl run (no {CONFIG}); "
+                          "use another --out (--force replaces only arpctl runs)")
+    elif args.stage == "policy" and not args.tokenizer_from:
         raise UsageError(f"--stage policy: {run_dir} has no finished tokenizer (train --stage tokenizer first, "
                          "or give --tokenizer-from RUN)")
-    return cfg
 
 
-def _write_config(run_dir: Path, cfg: RunConfig, meta) -> None:
-    run_dir.mkdir(parents=True, exist_ok=True)
+def _prepare_run_dir(folder: RunFolder, args, cfg: RunConfig, meta, fingerprint: str) -> None:
+    """Under the lock: reuse (--resume, --stage policy) or replace (--force) the run, or start it."""
+    run_dir = folder.dir
+    _check_out(run_dir, args)
+    if args.force and holds_run_files(run_dir):
+        log.info("%s: --force: deleting the run to start again", run_dir)
+        folder.empty()
+    if not (run_dir / CONFIG).is_file():
+        folder.fresh = True
+        return
+    _, saved_meta, doc = read_run_config(run_dir)
+    on_top = _on_top(run_dir, args)
+    if saved_meta.action_dim != meta.action_dim:
+        raise ArpctlError(f"{cfg.dataset}: action dimension {meta.action_dim} does not match the run's "
+                          f"{saved_meta.action_dim} ({run_dir})")
+    check_same_dataset(run_dir, doc, fingerprint, cfg.dataset, "--resume" if args.resume else "--stage policy")
+    # on top of a finished tokenizer only Stage I must agree; a resumed run must agree in full
+    sections = STAGE_ONE_SECTIONS if on_top and not args.resume else tuple(doc["config"])
+    diffs = _config_differences({k: v for k, v in doc["config"].items() if k in sections},
+                                {k: v for k, v in to_dict(cfg).items() if k in sections},
+                                frozenset(RESUMABLE) | {"stage", "dataset"})
+    if diffs:
+        raise UsageError(f"{run_dir}: options differ from the run's config: {'; '.join(diffs)}")
+
+
+def _write_config(run_dir: Path, cfg: RunConfig, meta, fingerprint: str) -> None:
     atomic_write_json(run_dir / CONFIG, {"arpctl_version": __version__, "dataset": cfg.dataset,
-                                         "config": to_dict(cfg), "dataset_meta": meta.to_dict()})
+                                         FINGERPRINT: fingerprint, "config": to_dict(cfg),
+                                         "dataset_meta": meta.to_dict()})
 
 
-def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
+def _check_models_build(cfg: RunConfig, meta) -> None:
+    """Build the networks once, untrained, so that their own checks fail before any work.
+
+    (Each stage seeds torch before building its models, so this changes no result.)"""
+    from arpctl.models import build_policy
+    from arpctl.models.policy import SkillModel
+
+    skill = SkillModel(cfg, meta) if cfg.policy != "bc" else None
+    if cfg.stage in ("policy", "all"):
+        build_policy(cfg, meta, skill)
+
+
+def _check_tokenizer_source(source: Path, cfg: RunConfig, fingerprint: str) -> None:
+    """--tokenizer-from: a finished Stage I, with this run's Stage I options, on this dataset."""
     src_cfg, _, doc = read_run_config(source)
     if not stage_done(source, "tokenizer"):
         raise ArpctlError(f"--tokenizer-from {source}: its tokenizer stage is not finished")
+    check_same_dataset(source, doc, fingerprint, cfg.dataset, "--tokenizer-from")
     mine = to_dict(cfg)
     diffs = _config_differences({k: doc["config"][k] for k in STAGE_ONE_SECTIONS},
                                 {k: mine[k] for k in STAGE_ONE_SECTIONS})
@@ -131,10 +166,13 @@ def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
             diffs.append(f"train.{key} (run: {doc['config']['train'][key]!r}, given: {mine['train'][key]!r})")
     if diffs:
         raise UsageError(f"--tokenizer-from {source}: its Stage I differs: {'; '.join(diffs)}")
+
+
+def _copy_tokenizer(source: Path, run_dir: Path) -> None:
     target = run_dir / "tokenizer"
     if not target.exists():
-        shutil.copytree(source / "tokenizer", run_dir / ".tokenizer.copy")
-        (run_dir / ".tokenizer.copy").rename(target)
+        shutil.copytree(source / "tokenizer", run_dir / COPY)
+        (run_dir / COPY).rename(target)
     # its Stage I curves belong to this run too
     from arpctl.train.loop import append_metrics
     from arpctl.util.jsonl import read_jsonl
@@ -144,42 +182,60 @@ def _copy_tokenizer(source: Path, run_dir: Path, cfg: RunConfig) -> None:
                 append_metrics(run_dir, record)
 
 
+def _train_policy(run_dir: Path, cfg: RunConfig, ds, meta, split, evaluator, progress: bool) -> None:
+    from arpctl.train.checkpoint import stage_state
+    from arpctl.train.loop import train_policy
+
+    skill = load_tokenizer(run_dir, cfg, meta) if cfg.policy != "bc" else None
+    if evaluator is not None:
+        evaluator.forget_from((stage_state(run_dir / "policy") or {}).get("epoch", 0) + 1)
+    try:
+        train_policy(run_dir, cfg, ds, meta, split, skill, evaluator, progress)
+    finally:
+        if evaluator is not None:
+            evaluator.close()
+
+
 def train_from_args(args: argparse.Namespace, make_evaluator: EvaluatorFactory) -> int:
+    from arpctl.data.fingerprint import dataset_fingerprint
     from arpctl.data.meta import DatasetMeta
-    from arpctl.train.loop import split_episodes, train_policy, train_tokenizer
+    from arpctl.train.loop import split_episodes, train_tokenizer
 
     run_dir = Path(args.out)
+    # every check that can refuse comes before any work (reading the data decodes its videos)
+    if args.resume and args.force:
+        raise UsageError("--resume and --force conflict: --resume continues the run in --out, --force deletes it")
+    check_not_an_input(run_dir, [args.dataset, args.tokenizer_from])
+    RunFolder.tidy(run_dir)  # a stage checkpoint a kill left parked is back before the run is judged
+    _check_out(run_dir, args)
     base = read_run_config(run_dir)[0] if args.resume and (run_dir / CONFIG).is_file() else None
     cfg = build_config(args, base)
-    if cfg.train.threads > 0:
-        torch.set_num_threads(cfg.train.threads)
     resolve_precision(cfg.train.precision, torch.device("cpu"))  # a bad choice fails before the run folder exists
     ds = _open_dataset(cfg)
     meta = DatasetMeta.from_dataset(ds)
     _check_data(cfg, meta)
-    cfg = _prepare_run_dir(run_dir, args, cfg, meta)
-    _write_config(run_dir, cfg, meta)
+    _check_models_build(cfg, meta)
     progress = not args.no_progress
-    split = split_episodes(ds, cfg.train.val_episodes)
-    log.info("%s: %d train / %d held-out episodes, %d samples", cfg.dataset, len(split.train_episodes),
-             len(split.val_episodes), len(split.train))
-
+    evaluator = make_evaluator(run_dir, cfg, meta, progress) if cfg.stage in ("policy", "all") else None
+    fingerprint = dataset_fingerprint(cfg.dataset)
     if args.tokenizer_from:
-        _copy_tokenizer(Path(args.tokenizer_from), run_dir, cfg)
-    uses_tokenizer = cfg.policy != "bc"
-    if uses_tokenizer and cfg.stage in ("tokenizer", "all") and not stage_done(run_dir, "tokenizer"):
-        train_tokenizer(run_dir, cfg, ds, meta, split, progress)
-    if cfg.stage in ("policy", "all"):
-        skill = load_tokenizer(run_dir, cfg, meta) if uses_tokenizer else None
-        evaluator = make_evaluator(run_dir, cfg, meta, progress)
-        if evaluator is not None:
-            from arpctl.train.checkpoint import stage_state
-            evaluator.forget_from((stage_state(run_dir / "policy") or {}).get("epoch", 0) + 1)
-        try:
-            train_policy(run_dir, cfg, ds, meta, split, skill, evaluator, progress)
-        finally:
-            if evaluator is not None:
-                evaluator.close()
+        _check_tokenizer_source(Path(args.tokenizer_from), cfg, fingerprint)
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+
+    with RunFolder(run_dir) as folder:
+        _prepare_run_dir(folder, args, cfg, meta, fingerprint)
+        _write_config(run_dir, cfg, meta, fingerprint)
+        split = split_episodes(ds, cfg.train.val_episodes)
+        log.info("%s: %d train / %d held-out episodes, %d samples", cfg.dataset, len(split.train_episodes),
+                 len(split.val_episodes), len(split.train))
+        if args.tokenizer_from:
+            _copy_tokenizer(Path(args.tokenizer_from), run_dir)
+        uses_tokenizer = cfg.policy != "bc"
+        if uses_tokenizer and cfg.stage in ("tokenizer", "all") and not stage_done(run_dir, "tokenizer"):
+            train_tokenizer(run_dir, cfg, ds, meta, split, progress)
+        if cfg.stage in ("policy", "all"):
+            _train_policy(run_dir, cfg, ds, meta, split, evaluator, progress)
     if not args.no_plot:
         from arpctl.train.curves import plot_training_curves
         plot_training_curves({run_dir.name: run_dir}, run_dir / "curves.png")

@@ -126,7 +126,8 @@ class StageTrainer:
             if state.get("done"):
                 return state
             log.info("%s: resuming %s at epoch %d/%d", self.run_dir, self.stage, start_epoch, self.epochs)
-            truncate_metrics(self.run_dir, self.stage, start_epoch)
+        # a kill between an epoch's metrics line and its checkpoint left a record of an epoch trained again
+        truncate_metrics(self.run_dir, self.stage, start_epoch)
         precision = resolve_precision(self.cfg.train.precision, torch.device("cpu"))
         log.info("%s: %s in %s (%s)", self.stage, "cpu", precision.name, precision.reason)
         min_lr = self.lr * self.cfg.train.min_lr_ratio

@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
-from arpctl.config import RunConfig, from_dict
-from arpctl.data.meta import DatasetMeta
 import torch
 
+from arpctl.config import ConfigError, RunConfig, from_dict
+from arpctl.data.meta import DatasetMeta
 from arpctl.models import build_policy
 from arpctl.models.policy import SkillModel
 from arpctl.train.checkpoint import load_stage, stage_state
 from arpctl.util.errors import ArpctlError
+from arpctl.util.fieldtypes import first_misfit
 from arpctl.util.fsutil import read_json
 from arpctl.util.jsonl import read_jsonl
 
@@ -27,12 +29,40 @@ def read_run_config(run_dir: Path) -> tuple[RunConfig, DatasetMeta, dict]:
     if not path.is_file():
         raise ArpctlError(f"{run_dir}: not an arpctl run (no {CONFIG})")
     doc = read_json(path)
+    for key in ("config", "dataset_meta"):
+        if not isinstance(doc, dict) or not isinstance(doc.get(key), dict):
+            raise ArpctlError(f"{path}: field '{key}' missing (not an arpctl run config)")
     try:
         cfg = from_dict(RunConfig, doc["config"])
-        meta = DatasetMeta(**doc["dataset_meta"])
-    except (KeyError, TypeError) as err:
-        raise ArpctlError(f"{path}: not an arpctl run config ({err})") from None
-    return cfg, meta, doc
+        cfg.validate()
+    except ConfigError as err:
+        raise ArpctlError(f"{path}: config.{err.key}: {err.problem}") from None
+    return cfg, _dataset_meta(doc["dataset_meta"], path), doc
+
+
+def _dataset_meta(fields: dict, path: Path) -> DatasetMeta:
+    """The run's DatasetMeta, checked: the networks are built from these sizes and statistics."""
+    try:
+        meta = DatasetMeta(**fields)
+    except TypeError as err:  # a field missing or unknown
+        raise ArpctlError(f"{path}: dataset_meta: {str(err).split('__init__() ')[-1]}") from None
+    misfit = first_misfit(meta)
+    if misfit is not None:
+        raise ArpctlError(f"{path}: dataset_meta.{misfit[0]}: expected {misfit[1]}, "
+                          f"got {getattr(meta, misfit[0])!r}")
+    lengths = {"action_low": meta.action_dim, "action_high": meta.action_dim,
+               "state_mean": meta.state_dim, "state_std": meta.state_dim}
+    if meta.action_dim < 1 or meta.state_dim < 0:
+        raise ArpctlError(f"{path}: dataset_meta: action_dim {meta.action_dim} / state_dim {meta.state_dim} "
+                          "out of range")
+    for key, length in lengths.items():
+        values = getattr(meta, key)
+        if len(values) != length or not all(math.isfinite(v) for v in values):
+            raise ArpctlError(f"{path}: dataset_meta.{key}: expected {length} finite numbers "
+                              f"(the action/state dim), got {values!r}")
+    if not (math.isfinite(meta.fps) and meta.fps > 0):
+        raise ArpctlError(f"{path}: dataset_meta.fps: expected a number > 0, got {meta.fps!r}")
+    return meta
 
 
 def stage_done(run_dir: Path, stage: str) -> bool:

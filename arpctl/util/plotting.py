@@ -2,8 +2,8 @@
 
 matplotlib is imported inside the functions (the CLI stays fast), and no global backend is
 touched. A PNG is a derived picture (training redraws curves.png as it resumes): it is replaced
-atomically, never left half-written; a command that takes a user's output path checks --force
-(fsutil.check_output_free) itself.
+atomically, never left half-written; a command that takes a user's output path checks it
+(outpath.guard_output) itself.
 """
 
 from __future__ import annotations
