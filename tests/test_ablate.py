@@ -103,8 +103,8 @@ def test_tiny_ablation_runs_and_rerun_reuses_cells(spec, tmp_path, capsys):
     assert main(ablate_args(spec, out, "--plan")) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     bc_lines = [line for line in lines if line["cell"].startswith(f"{TASK}/baseline-bc/")]
-    assert len(lines) == 6 and len(bc_lines) == 2
-    assert all(line["wave"] == 0 and line["finished"] and "--policy bc" in line["command"] for line in bc_lines)
+    assert len(lines) == 7 and lines[0]["cell"] == "prepare" and lines[0]["finished"] and len(bc_lines) == 2
+    assert all(line["wave"] == 1 and line["finished"] and "--policy bc" in line["command"] for line in bc_lines)
 
     # another budget in the same folder is refused instead of mixing results
     assert main(ablate_args(spec, out, "--policy-epochs", "3")) == 2

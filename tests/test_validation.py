@@ -86,7 +86,7 @@ def _damage(dataset, what):
     ("stats-missing", "meta/stats.json: missing"),
     ("tasks-truncated", "meta/tasks.parquet: not a readable parquet file"),
     ("fps-fast", "meta/info.json: field 'fps': expected a number > 0, got 'fast'"),
-    ("no-shape", "meta/info.json: features.action.shape: expected a list of sizes"),
+    ("no-shape", "meta/info.json: feature 'action' has no shape"),
 ])
 def test_bad_dataset_files_are_one_line_exit_1(tmp_path, capsys, what, needle):
     dataset = write_plain_dataset(tmp_path / "d")

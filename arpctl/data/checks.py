@@ -27,7 +27,9 @@ def _short(value, limit: int = 80) -> str:
 
 
 def check_info(info, path: Path) -> None:
-    """meta/info.json: fps a number > 0, counts integers >= 0, every feature a dtype and a shape."""
+    """meta/info.json: fps a number > 0, counts integers >= 0, every feature a dtype and a shape.
+
+    (The reader then checks the shapes of the features it uses.)"""
     if not isinstance(info, dict):
         raise DataError(f"{path}: expected a JSON object")
     fps = info.get("fps")
@@ -39,22 +41,15 @@ def check_info(info, path: Path) -> None:
             raise DataError(f"{path}: field '{key}': expected an integer >= 0, got {value!r}")
     features = info.get("features")
     if not isinstance(features, dict):
-        raise DataError(f"{path}: field 'features': expected an object of features, got {features!r}")
+        raise DataError(f"{path}: 'features' is not a table of features")
     for name, feature in features.items():
-        where = f"{path}: features.{name}"
-        if not isinstance(feature, dict):
-            raise DataError(f"{where}: expected an object with dtype and shape")
+        if not isinstance(feature, dict) or not isinstance(feature.get("shape"), list):
+            raise DataError(f"{path}: feature '{name}' has no shape")
+        shape = feature["shape"]
+        if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
+            raise DataError(f"{path}: feature '{name}' has shape {_short(shape)}, expected a list of sizes")
         if not isinstance(feature.get("dtype"), str):
-            raise DataError(f"{where}.dtype: expected a string, got {feature.get('dtype')!r}")
-        shape = feature.get("shape")
-        if not (isinstance(shape, list) and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0
-                                                for n in shape)):
-            raise DataError(f"{where}.shape: expected a list of sizes, got {_short(shape)}")
-    for name in (ACTION, STATE):
-        if name in features and len(features[name]["shape"]) != 1:
-            raise DataError(f"{path}: features.{name}.shape: expected one size, got {features[name]['shape']}")
-    if ACTION in features and features[ACTION]["shape"][0] < 1:
-        raise DataError(f"{path}: features.{ACTION}.shape: expected at least one action dimension")
+            raise DataError(f"{path}: feature '{name}' has no dtype")
 
 
 # the statistics training reads (normalisation), per feature

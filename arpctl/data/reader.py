@@ -164,12 +164,7 @@ class ChunkDataset:
     # -- loading -------------------------------------------------------------------------------
     def _read_features(self, features: dict) -> None:
         """Which features arpctl uses: action, observation.state (optional), cameras (video or image)."""
-        where = self.root / "meta/info.json"
-        if not isinstance(features, dict):
-            raise DataError(f"{where}: 'features' is not a table of features")
-        for key, feature in features.items():
-            if not isinstance(feature, dict) or not isinstance(feature.get("shape"), list):
-                raise DataError(f"{where}: feature '{key}' has no shape")
+        where = self.root / "meta/info.json"  # each feature has a shape and a dtype: load_info checked
         if ACTION not in features:
             raise DataError(f"{where}: no '{ACTION}' feature (the dataset has: {', '.join(features)}); "
                             f"arpctl learns actions")
