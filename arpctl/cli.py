@@ -53,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # `train --nproc` relaunches itself with it
     verbose = getattr(args, "verbose", False)
     _setup_logging(verbose)
     try:

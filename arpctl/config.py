@@ -1,7 +1,8 @@
-"""Configs are dataclasses: defaults here, CLI flags and `--set key=value` on top, JSON in the run folder.
+"""Configs are dataclasses: defaults here, a named preset, CLI flags and `--set key=value` on top,
+JSON in the run folder.
 
-The defaults are CPU-sized (a 2-core laptop trains them in minutes); QueST's sizes are one
-`--set` away (see README, "Model sizes").
+The defaults (`--preset cpu`) are CPU-sized: a 2-core laptop trains them in minutes. `--preset quest`
+and `--preset paper` are the sizes of QueST and of the ARP paper (see PRESETS).
 """
 
 from __future__ import annotations
@@ -250,11 +251,13 @@ class TrainConfig:
     # auto: bfloat16 autocast where the hardware computes it natively, else float32 (CPU) or
     # float16 + grad scaler (CUDA); see arpctl/train/devices.py. Configs before it held `bf16: bool`.
     precision: str = "auto"           # auto | bf16 | fp16 | fp32
+    device: str = "auto"              # auto (cuda when there is one) | cpu | cuda | cuda:N
     threads: int = 0                  # 0 = torch default
     steps_per_epoch: int = 0          # 0 = one pass over the training samples
     eval_every: int = 0               # epochs between Meta-World evaluations (0 = off)
     eval_episodes: int = 20
     eval_task: str = ""
+    eval_workers: int = 0             # simulator processes for evaluation (0 or 1 = in this process)
     # actions executed per chunk before re-planning (QueST: 8; measured on drawer-open-v3, same 20
     # seeds, same run: 4 succeeded 75%, 8 succeeded 50%: closing the loop sooner corrects drift)
     execute_steps: int = 4
@@ -266,10 +269,12 @@ class TrainConfig:
         "min_lr_ratio": Range(0.0, 1.0), "grad_clip": Range(0.0), "val_episodes": NON_NEGATIVE,
         "precision": Choice(PRECISIONS), "threads": NON_NEGATIVE, "steps_per_epoch": NON_NEGATIVE,
         "eval_every": NON_NEGATIVE, "eval_episodes": POSITIVE, "execute_steps": POSITIVE,
+        "eval_workers": NON_NEGATIVE,
     }
 
     def validate(self) -> None:
         check_section(self)
+        check_device_name(self.device)
 
     @staticmethod
     def upgrade(data: dict) -> dict:
@@ -284,6 +289,15 @@ class TrainConfig:
         old = data.pop("bf16")
         data.setdefault("precision", "auto" if old is True else legacy_bf16(old))
         return data
+
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def check_device_name(name: str) -> None:
+    base, _, index = name.partition(":")
+    if base not in DEVICES or (index and (base != "cuda" or not index.isdigit())):
+        raise UsageError(f"--device: expected auto, cpu, cuda or cuda:N, got {name!r}")
 
 
 def legacy_bf16(value) -> str:
@@ -303,6 +317,7 @@ class RunConfig:
     dataset: str = ""
     policy: str = "arp"               # arp | bc (the plain behaviour-cloning baseline: no tokenizer)
     stage: str = "all"                # tokenizer | policy | all
+    preset: str = "cpu"               # the named sizes the values started from (PRESETS)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
     vision: VisionConfig = field(default_factory=VisionConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -325,6 +340,36 @@ class RunConfig:
                                                      f"(--horizon) {self.tokenizer.horizon}")
 
 
+# QueST's sizes (pairlab/QueST config/algo/quest.yaml, config/train_base.yaml; shared/REFERENCE.md),
+# with the optimiser settings that go with them. The vision encoder is ours at ResNet-18's stage widths
+# (QueST trains a ResNet-18 from scratch). How arpctl acts (re-plan every 4 actions, greedy tokens) stays.
+_QUEST = {
+    "tokenizer.width": 256, "tokenizer.encoder_layers": 2, "tokenizer.decoder_layers": 4, "tokenizer.heads": 4,
+    "tokenizer.dropout": 0.1,
+    "prior.dim": 384, "prior.layers": 6, "prior.heads": 6, "prior.dropout": 0.1,
+    "vision.channels": (64, 128, 256, 512), "vision.visual_dim": 256, "vision.state_dim_hidden": 128,
+    "train.batch_size": 128, "train.lr": 1e-4, "train.policy_lr": 1e-4, "train.weight_decay": 1e-4,
+    "train.min_lr_ratio": 0.1,
+}
+# `--preset NAME`: applied first, so flags and --set still override it; the name goes into config.json.
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {},          # the defaults above
+    "quest": _QUEST,
+    # The ARP paper states no model size, batch or learning rate; it builds on QueST, so its sizes
+    # are QueST's. What it does state (FSQ [8,5,5,5], alignment, 2-step IRH) is the default anyway.
+    "paper": dict(_QUEST),
+}
+
+
+def apply_preset(cfg: "RunConfig", name: str) -> None:
+    if name not in PRESETS:
+        raise UsageError(f"--preset: expected {', '.join(PRESETS)}, got {name!r}")
+    cfg.preset = name
+    for path, value in PRESETS[name].items():
+        section, key = path.split(".")
+        setattr(getattr(cfg, section), key, value)
+
+
 # `arpctl train` flag (argparse dest) -> (config section, key); the command gives them None defaults,
 # which mean "not given" (so --resume can tell what changed)
 FLAGS = {
@@ -344,13 +389,14 @@ FLAGS = {
     "steps_per_epoch": ("train", "steps_per_epoch"), "threads": ("train", "threads"),
     "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
     "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),
-    "precision": ("train", "precision"),
+    "precision": ("train", "precision"), "device": ("train", "device"), "eval_workers": ("train", "eval_workers"),
 }
 FLAG_OF = {f"{section}.{key}": flag.replace("_", "-") for flag, (section, key) in FLAGS.items()}
 FLAG_OF.update({"stage": "stage", "policy": "policy"})
 # options that may change when a run is resumed: they do not change what is learned
-# (the precision changes how fast, and the last float digits)
-RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads", "train.precision"}
+# (the device and the precision change how fast, and the last float digits)
+RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads", "train.precision", "train.device",
+             "train.eval_workers"}
 
 
 def to_dict(cfg: Any) -> dict:

@@ -66,3 +66,19 @@ def test_a_bad_precision_is_a_usage_error():
     apply_override(cfg, "train.precision=fp8")
     with pytest.raises(UsageError, match="--precision"):
         cfg.validate()
+
+
+def test_presets_set_named_sizes_and_record_their_name():
+    from arpctl.config import PRESETS, apply_preset
+
+    cfg = RunConfig()
+    apply_preset(cfg, "quest")
+    assert (cfg.preset, cfg.tokenizer.width, cfg.tokenizer.decoder_layers) == ("quest", 256, 4)
+    assert (cfg.prior.dim, cfg.prior.layers, cfg.prior.heads, cfg.train.lr) == (384, 6, 6, 1e-4)
+    assert from_dict(RunConfig, to_dict(cfg)) == cfg
+    cpu = RunConfig()
+    apply_preset(cpu, "cpu")
+    assert cpu == RunConfig()
+    assert PRESETS["paper"] == PRESETS["quest"]  # the paper gives no sizes: QueST's (see config.py)
+    with pytest.raises(UsageError, match="--preset"):
+        apply_preset(RunConfig(), "huge")

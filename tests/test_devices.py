@@ -54,3 +54,24 @@ def test_autocast_follows_the_precision():
         assert (x @ x).dtype is torch.bfloat16
     with Precision("fp32", "cpu").autocast():
         assert (x @ x).dtype is torch.float32
+
+
+def test_device_names_and_the_cpu_fallback():
+    from arpctl.train.devices import resolve_device
+
+    assert resolve_device("cpu") == CPU
+    if not torch.cuda.is_available():
+        assert resolve_device("auto") == CPU
+        for name in ("cuda", "cuda:1"):
+            with pytest.raises(ArpctlError, match=f"--device {name}: CUDA is not available"):
+                resolve_device(name)
+    for bad in ("gpu", "cuda:x", "cpu:0", ""):
+        with pytest.raises(UsageError, match="--device"):
+            resolve_device(bad)
+
+
+def test_batches_stay_where_they_are_on_the_cpu():
+    from arpctl.train.devices import to_device
+
+    batch = {"actions": torch.zeros(2, 3), "images": {"cam": torch.zeros(2, 4, 4, 3, dtype=torch.uint8)}}
+    assert to_device(batch, CPU) is batch  # no copy per sample, nor per batch

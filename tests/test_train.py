@@ -230,3 +230,31 @@ def test_a_collapsed_codebook_is_reported(demos, tmp_path, caplog):
     last = metrics(tmp_path / "run", "tokenizer")[-1]
     assert last["val/quant_perplexity"] < 1.5
     assert "codebook collapsed" in caplog.text
+
+
+def test_preset_is_written_into_the_config_and_flags_override_it(demos, tmp_path, capsys):
+    run = tmp_path / "quest"
+    assert train(demos, run, "--preset", "quest", "--set", "prior.layers=2", "--stage", "tokenizer",
+                 "--tokenizer-epochs", "1", "--steps-per-epoch", "1", "--batch-size", "4", "--align-weight", "0") == 0
+    cfg = json.loads((run / "config.json").read_text())["config"]
+    # TINY's --set (tokenizer.width=32, ...) and this one win over the preset; the rest is QueST's
+    assert cfg["preset"] == "quest" and cfg["tokenizer"]["width"] == 32 and cfg["prior"]["layers"] == 2
+    assert cfg["prior"]["heads"] == 2 and cfg["vision"]["channels"] == [8, 16]
+    assert cfg["train"]["lr"] == 1e-4 and cfg["train"]["batch_size"] == 4 and cfg["tokenizer"]["dropout"] == 0.1
+    capsys.readouterr()
+    assert train(demos, run, "--preset", "paper", "--stage", "tokenizer", "--resume") == 2
+    assert "--preset paper: the run was made with --preset quest" in capsys.readouterr().err
+
+
+def test_cuda_asked_for_without_one_is_a_one_line_error(demos, tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert train(demos, tmp_path / "run", "--device", "cuda") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--device cuda: CUDA is not available" in err[0]
+    assert not (tmp_path / "run").exists()
+    assert main(["eval", str(tmp_path / "missing"), "--device", "cuda"]) == 1
+    assert "CUDA is not available" in capsys.readouterr().err
+    assert train(demos, tmp_path / "run", "--device", "tpu") == 2

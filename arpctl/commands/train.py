@@ -4,6 +4,8 @@
   arpctl train data/mw-reach --out runs/tok --stage tokenizer --quantizer vq
   arpctl train data/mw-reach --out runs/tok --stage policy --head flow   # Stage II on top of it
   arpctl train data/mw-reach --out runs/arp --resume              # continue an interrupted run
+  arpctl train data/mw-reach --out runs/arp --nproc 2 --device cpu   # data-parallel: 2 processes (torchrun)
+  torchrun --nproc-per-node 8 -m arpctl train D --out R --preset quest  # the same, launched by torchrun
 
 Every option below is also a config key for `--set section.key=value` (see README, "Model sizes").
 """
@@ -33,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="reuse the finished Stage I of another run (same Stage I options) instead of training one")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--force", action="store_true", help="delete an existing --out and start again")
+    p.add_argument("--preset", choices=["cpu", "quest", "paper"],
+                   help="named sizes: cpu (minutes on a laptop), quest (QueST's), paper (the ARP paper's, "
+                        "which are QueST's); flags and --set override it [cpu]")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any config key, e.g. --set tokenizer.width=256 --set prior.layers=6")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
@@ -41,6 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="autocast dtype; auto: bf16 where the CPU/GPU computes it natively, else fp32 on "
                         "the CPU and fp16 with a grad scaler on CUDA [auto]")
     p.add_argument("--no-bf16", action="store_true", help="train in float32 (the same as --precision fp32)")
+    p.add_argument("--device", help="auto (CUDA when there is one), cpu, cuda or cuda:N [auto]")
+    p.add_argument("--nproc", type=int, metavar="N",
+                   help="data-parallel over N processes on this machine: launches torchrun itself "
+                        "(gloo on the CPU, NCCL on CUDA; the global --batch-size is split over them)")
     p.add_argument("--freeze-vision", action="store_true", help="Stage II: freeze the Stage I vision encoder")
     p.add_argument("--no-plot", action="store_true", help="do not draw RUN/curves.png")
 
@@ -85,10 +94,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--eval-every", type=int, help="Meta-World evaluation every N policy epochs; 0 = off [0]")
     c.add_argument("--eval-episodes", type=int, help="[20]")
     c.add_argument("--eval-task", help="Meta-World task to evaluate on [the dataset's task]")
+    c.add_argument("--eval-workers", type=int, metavar="N",
+                   help="evaluate in N simulator processes, planning for all of them in one batch [0]")
     c.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [4]")
 
 
+def without_nproc(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--nproc":
+            skip = True
+        elif not arg.startswith("--nproc="):
+            out.append(arg)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
+    import os
+
+    if args.nproc is not None and args.nproc < 1:
+        from arpctl.util.errors import UsageError
+        raise UsageError(f"--nproc: expected at least 1, got {args.nproc}")
+    if args.nproc and args.nproc > 1 and "WORLD_SIZE" not in os.environ:
+        from arpctl.train.distributed import launch_torchrun
+
+        return launch_torchrun(without_nproc(args.argv), args.nproc)
     from arpctl.evaluate.rollout import make_evaluator
     from arpctl.train.driver import train_from_args
 

@@ -11,6 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from arpctl.util.distributed import gather_shards
 from arpctl.util.errors import UsageError
 
 
@@ -32,7 +33,10 @@ class Alignment(nn.Module):
         self.g_k = projector(visual_dim, hidden, proj_dim)
 
     def similarities(self, latent: torch.Tensor, visual: torch.Tensor) -> torch.Tensor:
-        """(B, N, D), (B, E) -> (B, B) cosine / tau; row i is action latent i against every image."""
+        """(B, N, D), (B, E) -> (B, B) cosine / tau; row i is action latent i against every image.
+
+        In a data-parallel step B is the global batch: every rank's samples are negatives.
+        """
         x = latent.detach().flatten(1)
         if x.shape[1] != self.latent_dim or visual.ndim != 2 or visual.shape[1] != self.visual_dim:
             raise UsageError(f"alignment: expected latent (B, N*D = {self.latent_dim}) and visual "
@@ -41,8 +45,8 @@ class Alignment(nn.Module):
         k = self.g_k(visual)
         # cosine / 0.1 in bfloat16 keeps ~3 digits: the logits are computed in float32
         with torch.autocast(device_type=q.device.type, enabled=False):
-            q = F.normalize(q.float(), dim=-1)
-            k = F.normalize(k.float(), dim=-1)
+            q = gather_shards(F.normalize(q.float(), dim=-1))
+            k = gather_shards(F.normalize(k.float(), dim=-1))
             return q @ k.t() / self.temperature
 
     def forward(self, latent: torch.Tensor, visual: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

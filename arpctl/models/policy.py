@@ -21,6 +21,7 @@ from arpctl.models.alignment import Alignment
 from arpctl.models.observation import ObservationEncoder
 from arpctl.models.prior import SkillPrior
 from arpctl.models.tokenizer import SkillTokenizer
+from arpctl.util.distributed import mean_over_shards
 
 
 STATE_STD_FLOOR = 1e-2  # in the state's own units (1 cm, 0.6 degrees, 1% of a [0, 1] gripper)
@@ -65,7 +66,9 @@ def observation_encoder(cfg: RunConfig, meta: DatasetMeta) -> ObservationEncoder
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
     weight = (~is_pad).unsqueeze(-1).to(pred.dtype)
-    return ((pred - target).abs() * weight).sum() / (weight.sum() * pred.shape[-1]).clamp_min(1.0)
+    # a data-parallel shard divides by the mean count over ranks: the ranks' mean is the global mean
+    count = mean_over_shards(weight.sum())
+    return ((pred - target).abs() * weight).sum() / (count * pred.shape[-1]).clamp_min(1.0)
 
 
 class SkillModel(nn.Module):
@@ -231,7 +234,7 @@ class ARPPolicy(nn.Module):
     def act(self, batch: dict, generator: torch.Generator | None = None) -> np.ndarray:
         """(B, H, action_dim) action chunks in the dataset's units."""
         refined = self.predict(batch, generator)["refined"]
-        return self.normalizer.unnormalize_actions(refined).numpy()
+        return self.normalizer.unnormalize_actions(refined).cpu().numpy()
 
     @torch.no_grad()
     def evaluate(self, batch: dict) -> dict:

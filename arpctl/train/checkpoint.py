@@ -3,6 +3,9 @@
 A stage checkpoint is a folder `RUN/<stage>/` holding model.safetensors, optimizer.safetensors
 and state.json; it is written beside its final place and renamed in, so a crash leaves the
 previous checkpoint (or none), never a half-written one.
+
+Tensors are written from the CPU and read onto the CPU; loading copies them into wherever the
+model and the optimizer live, so a checkpoint written on a GPU loads on a CPU and back.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tens
     for pid, pstate in sd["state"].items():
         for key, value in pstate.items():
             if torch.is_tensor(value):
-                tensors[f"{pid}.{key}"] = value.detach().clone().contiguous()
+                tensors[f"{pid}.{key}"] = value.detach().to("cpu", copy=True).contiguous()
             else:
                 scalars.setdefault(str(pid), {})[key] = value
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
@@ -43,13 +46,14 @@ def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tens
 
 
 def save_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None,
-               state: dict, save_rng: bool = True) -> None:
-    """Write model + optimizer + torch RNG + state.json into `folder`, replacing any older one atomically.
+               state: dict, save_rng: bool = True, rng: dict[str, torch.Tensor] | None = None) -> None:
+    """Write model + optimizer + RNG states + state.json into `folder`, replacing any older one atomically.
 
-    The RNG state is what makes a resumed run end with the same weights as an uninterrupted one.
+    The RNG state is what makes a resumed run end with the same weights as an uninterrupted one;
+    `rng` names the states to keep (default: this process's torch CPU RNG as "torch").
     """
     with atomic_dir(folder, force=True) as tmp:
-        weights = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+        weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         _write_tensors(weights, tmp / "model.safetensors", folder)
         meta = dict(state)
         if optimizer is not None:
@@ -57,7 +61,7 @@ def save_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Opti
             _write_tensors(tensors, tmp / "optimizer.safetensors", folder)
             meta["optimizer"] = skeleton
         if save_rng:
-            _write_tensors({"torch": torch.get_rng_state()}, tmp / "rng.safetensors", folder)
+            _write_tensors(rng or {"torch": torch.get_rng_state()}, tmp / "rng.safetensors", folder)
         (tmp / "state.json").write_text(json.dumps(meta, indent=1))
 
 
@@ -72,7 +76,7 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise ArpctlError(f"{path}: missing (is this a finished stage of an arpctl run?)")
     try:
-        return load_file(str(path))
+        return load_file(str(path), device="cpu")  # the model's load_state_dict copies to its device
     except Exception as err:  # safetensors raises its own error types on corrupt files
         raise ArpctlError(f"{path}: not a readable safetensors file ({_first_line(err)})") from None
 
@@ -95,7 +99,10 @@ def load_weights(folder: Path, model: torch.nn.Module, strict: bool = True) -> N
 
 
 def load_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None) -> dict:
-    """Restore a stage checkpoint in place; returns its state.json (without the optimizer skeleton)."""
+    """Restore a stage checkpoint in place; returns its state.json (without the optimizer skeleton).
+
+    The optimizer's moments move to its parameters' device (torch's load_state_dict does that).
+    """
     folder = Path(folder)
     load_weights(folder, model)
     state = _read_state(folder / "state.json")
@@ -107,13 +114,13 @@ def load_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Opti
             _restore_optimizer(optimizer, tensors, skeleton)
         except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as err:
             raise ArpctlError(f"{path}: does not fit the model's optimizer ({_first_line(err)})") from None
-    if (folder / "rng.safetensors").is_file():
-        path = folder / "rng.safetensors"
-        tensors = _read_tensors(path)
+    rng = load_rng(folder)
+    if rng:
+        # one process saved "torch"; a data-parallel run "torch.rank<r>" (the trainer restores each rank's)
         try:
-            torch.set_rng_state(tensors["torch"])
+            torch.set_rng_state(rng["torch"] if "torch" in rng else rng["torch.rank0"])
         except (KeyError, TypeError, RuntimeError) as err:
-            raise ArpctlError(f"{path}: not a torch RNG state ({_first_line(err)})") from None
+            raise ArpctlError(f"{folder / 'rng.safetensors'}: not a torch RNG state ({_first_line(err)})") from None
     return state
 
 
@@ -133,6 +140,12 @@ def _read_state(path: Path) -> dict:
             raise ArpctlError(f"{path}: field '{key}': expected "
                               f"{'true or false' if kind is bool else 'an integer >= 0'}, got {value!r}")
     return state
+
+
+def load_rng(folder: Path) -> dict[str, torch.Tensor]:
+    """The RNG states saved with a stage checkpoint ({} for none)."""
+    path = Path(folder) / "rng.safetensors"
+    return _read_tensors(path) if path.is_file() else {}
 
 
 def stage_state(folder: Path) -> dict | None:

@@ -16,13 +16,35 @@ from pathlib import Path
 
 import torch
 
-from arpctl.config import PRECISIONS
+from arpctl.config import PRECISIONS, check_device_name
 from arpctl.util.errors import ArpctlError, UsageError
 
 log = logging.getLogger("arpctl")
 
 # /proc/cpuinfo flags of x86 CPUs that run bfloat16 matmuls in hardware
 NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def resolve_device(name: str, local_rank: int | None = None) -> torch.device:
+    """auto -> cuda when there is one, else cpu; cuda without a GPU is a one-line error (exit 1).
+
+    Under torchrun each rank takes the GPU of its local rank (cuda -> cuda:LOCAL_RANK).
+    """
+    check_device_name(name)
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        why = ("this torch is a CPU-only build" if not torch.backends.cuda.is_built()
+               else "no CUDA device is visible (check nvidia-smi and CUDA_VISIBLE_DEVICES)")
+        raise ArpctlError(f"--device {name}: CUDA is not available: {why}")
+    if ":" in name:
+        index = int(name.split(":")[1])
+    else:
+        index = local_rank or 0
+    if index >= torch.cuda.device_count():
+        raise ArpctlError(f"--device {name}: there are only {torch.cuda.device_count()} CUDA device(s)")
+    torch.cuda.set_device(index)
+    return torch.device("cuda", index)
 
 
 @functools.lru_cache(maxsize=1)
@@ -78,3 +100,16 @@ def resolve_precision(setting: str, device: torch.device) -> Precision:
         return (Precision("bf16", kind, "the CPU has native bfloat16") if cpu_runs_bf16_natively() else
                 Precision("fp32", kind, "the CPU has no native bfloat16, which autocast would emulate slowly"))
     return Precision(setting, kind, "asked for")
+
+
+def pin(tensor: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """Page-locked host memory, so the copy to a GPU is one DMA that overlaps compute; a no-op for the CPU."""
+    return tensor.pin_memory() if device.type == "cuda" else tensor
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    """A batch dict (tensors, and dicts of tensors for images) on `device`; nothing is copied for the CPU."""
+    if device.type == "cpu":
+        return batch
+    return {key: to_device(value, device) if isinstance(value, dict) else
+            pin(value, device).to(device, non_blocking=True) for key, value in batch.items()}

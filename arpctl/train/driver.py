@@ -9,6 +9,7 @@ Evaluation during training (`--eval-every`) belongs to a later layer, so the cal
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import shutil
 from pathlib import Path
@@ -17,12 +18,11 @@ from typing import Any, Callable
 import torch
 
 from arpctl import __version__
-from arpctl.config import FLAGS, RESUMABLE, RunConfig, apply_override, to_dict
+from arpctl.config import FLAGS, RESUMABLE, RunConfig, apply_override, apply_preset, to_dict
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json
 from arpctl.util.outpath import RUN, check_not_an_input, check_writable
 from arpctl.util.output import print_json
-from arpctl.train.devices import resolve_precision
 from arpctl.train.run_folder import CONFIG, describe_run, format_run, load_tokenizer, read_run_config, stage_done
 from arpctl.train.run_guard import COPY, FINGERPRINT, RunFolder, check_same_dataset, holds_run_files
 
@@ -35,7 +35,13 @@ EvaluatorFactory = Callable[[Path, RunConfig, Any, bool], Any]
 
 
 def build_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """The preset (or the resumed run's config), then the flags, then --set."""
+    preset = getattr(args, "preset", None)
+    if base is not None and preset not in (None, base.preset):
+        raise UsageError(f"--preset {preset}: the run was made with --preset {base.preset}")
     cfg = base or RunConfig()
+    if base is None and preset:
+        apply_preset(cfg, preset)
     for flag, (section, key) in FLAGS.items():
         value = getattr(args, flag, None)
         if value is not None:
@@ -182,7 +188,7 @@ def _copy_tokenizer(source: Path, run_dir: Path) -> None:
                 append_metrics(run_dir, record)
 
 
-def _train_policy(run_dir: Path, cfg: RunConfig, ds, meta, split, evaluator, progress: bool) -> None:
+def _train_policy(run_dir: Path, cfg: RunConfig, ds, meta, split, evaluator, progress: bool, runtime) -> None:
     from arpctl.train.checkpoint import stage_state
     from arpctl.train.loop import train_policy
 
@@ -190,52 +196,81 @@ def _train_policy(run_dir: Path, cfg: RunConfig, ds, meta, split, evaluator, pro
     if evaluator is not None:
         evaluator.forget_from((stage_state(run_dir / "policy") or {}).get("epoch", 0) + 1)
     try:
-        train_policy(run_dir, cfg, ds, meta, split, skill, evaluator, progress)
+        train_policy(run_dir, cfg, ds, meta, split, skill, evaluator, progress, runtime)
     finally:
         if evaluator is not None:
             evaluator.close()
 
 
 def train_from_args(args: argparse.Namespace, make_evaluator: EvaluatorFactory) -> int:
-    from arpctl.data.fingerprint import dataset_fingerprint
-    from arpctl.data.meta import DatasetMeta
-    from arpctl.train.loop import split_episodes, train_tokenizer
+    from arpctl.train.distributed import ranks_from_environment, shutdown
+    from arpctl.train.runtime import resolve_runtime
 
     run_dir = Path(args.out)
     # every check that can refuse comes before any work (reading the data decodes its videos)
     if args.resume and args.force:
         raise UsageError("--resume and --force conflict: --resume continues the run in --out, --force deletes it")
     check_not_an_input(run_dir, [args.dataset, args.tokenizer_from])
-    RunFolder.tidy(run_dir)  # a stage checkpoint a kill left parked is back before the run is judged
+    if ranks_from_environment().main:  # under torchrun, rank 0 alone touches the run folder
+        RunFolder.tidy(run_dir)  # a stage checkpoint a kill left parked is back before the run is judged
     _check_out(run_dir, args)
     base = read_run_config(run_dir)[0] if args.resume and (run_dir / CONFIG).is_file() else None
     cfg = build_config(args, base)
-    resolve_precision(cfg.train.precision, torch.device("cpu"))  # a bad choice fails before the run folder exists
-    ds = _open_dataset(cfg)
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+    runtime = resolve_runtime(cfg)  # a bad device or precision fails here; joins torchrun's process group
+    try:
+        return _train(args, cfg, run_dir, runtime, make_evaluator)
+    finally:
+        shutdown()
+
+
+def _train(args, cfg: RunConfig, run_dir: Path, runtime, make_evaluator: EvaluatorFactory) -> int:
+    from arpctl.data.fingerprint import dataset_fingerprint
+    from arpctl.data.meta import DatasetMeta
+    from arpctl.train.distributed import barrier, on_main
+    from arpctl.train.loop import split_episodes, train_tokenizer
+
+    ranks, device = runtime.ranks, runtime.device
+    ds = on_main(ranks, lambda: _open_dataset(cfg), device)  # rank 0 decodes the video cache; the others find it
+    if not ranks.main:
+        ds = _open_dataset(cfg)
     meta = DatasetMeta.from_dataset(ds)
     _check_data(cfg, meta)
     _check_models_build(cfg, meta)
-    progress = not args.no_progress
-    evaluator = make_evaluator(run_dir, cfg, meta, progress) if cfg.stage in ("policy", "all") else None
-    fingerprint = dataset_fingerprint(cfg.dataset)
-    if args.tokenizer_from:
-        _check_tokenizer_source(Path(args.tokenizer_from), cfg, fingerprint)
-    if cfg.train.threads > 0:
-        torch.set_num_threads(cfg.train.threads)
+    progress = not args.no_progress and ranks.main
 
-    with RunFolder(run_dir) as folder:
+    def check_sources():
+        fingerprint = dataset_fingerprint(cfg.dataset)
+        if args.tokenizer_from:
+            _check_tokenizer_source(Path(args.tokenizer_from), cfg, fingerprint)
+        return fingerprint
+
+    # rank 0 evaluates (and writes eval.jsonl) while the others wait at the epoch's barrier
+    evaluator = on_main(ranks, lambda: make_evaluator(run_dir, cfg, meta, progress)
+                        if cfg.stage in ("policy", "all") else None, device)
+    fingerprint = on_main(ranks, check_sources, device)
+
+    def start(stack: contextlib.ExitStack) -> None:
+        folder = stack.enter_context(RunFolder(run_dir))  # rank 0 holds the lock to the end
         _prepare_run_dir(folder, args, cfg, meta, fingerprint)
         _write_config(run_dir, cfg, meta, fingerprint)
+        if args.tokenizer_from:
+            _copy_tokenizer(Path(args.tokenizer_from), run_dir)
+
+    with contextlib.ExitStack() as stack:
+        on_main(ranks, lambda: start(stack), device)
         split = split_episodes(ds, cfg.train.val_episodes)
         log.info("%s: %d train / %d held-out episodes, %d samples", cfg.dataset, len(split.train_episodes),
                  len(split.val_episodes), len(split.train))
-        if args.tokenizer_from:
-            _copy_tokenizer(Path(args.tokenizer_from), run_dir)
         uses_tokenizer = cfg.policy != "bc"
         if uses_tokenizer and cfg.stage in ("tokenizer", "all") and not stage_done(run_dir, "tokenizer"):
-            train_tokenizer(run_dir, cfg, ds, meta, split, progress)
+            train_tokenizer(run_dir, cfg, ds, meta, split, progress, runtime)
         if cfg.stage in ("policy", "all"):
-            _train_policy(run_dir, cfg, ds, meta, split, evaluator, progress)
+            _train_policy(run_dir, cfg, ds, meta, split, evaluator, progress, runtime)
+        barrier(ranks)
+    if not ranks.main:
+        return 0
     if not args.no_plot:
         from arpctl.train.curves import plot_training_curves
         plot_training_curves({run_dir.name: run_dir}, run_dir / "curves.png")

@@ -1,8 +1,8 @@
 """The one training loop, used by both stages: seeded, checkpointed every epoch, resumable exactly.
 
-Every random draw (batch order, augmentation, dropout, IRH noise) comes from torch's global RNG,
-whose state is saved with each epoch's checkpoint, so `--resume` ends with the same weights as an
-uninterrupted run.
+The batch order of each epoch comes from a generator seeded by (seed, stage, epoch); every other
+random draw (augmentation, dropout, IRH noise) comes from torch's global RNG, whose state is saved
+with each epoch's checkpoint, so `--resume` ends with the same weights as an uninterrupted run.
 """
 
 from __future__ import annotations
@@ -18,8 +18,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from arpctl.train.checkpoint import load_stage, save_stage, stage_state
-from arpctl.train.devices import resolve_precision
+from arpctl.train.checkpoint import load_rng, load_stage, save_stage, stage_state
+from arpctl.train.devices import to_device
+from arpctl.train.distributed import (average_gradients, barrier, broadcast_buffers, broadcast_parameters,
+                                      gather_rng_states, mean_over_ranks)
+from arpctl.train.runtime import Runtime, cpu_runtime
+from arpctl.util.distributed import sharded_batch
+from arpctl.util.errors import UsageError
 from arpctl.config import RunConfig
 from arpctl.util.fsutil import atomic_write_bytes
 from arpctl.data.meta import DatasetMeta
@@ -84,52 +89,130 @@ def _mean_logs(logs: list[dict]) -> dict:
     return {k: float(np.mean([entry[k] for entry in logs if k in entry])) for k in sorted(keys)}
 
 
-def evaluate_in_batches(fn: Callable[[dict], dict], ds, sample_ids: np.ndarray, batch_size: int) -> dict:
-    logs = [fn(to_tensors(ds.batch(sample_ids[i:i + batch_size])))
+def evaluate_in_batches(fn: Callable[[dict], dict], ds, sample_ids: np.ndarray, batch_size: int,
+                        device: torch.device | None = None) -> dict:
+    device = device or torch.device("cpu")
+    logs = [fn(to_device(to_tensors(ds.batch(sample_ids[i:i + batch_size])), device))
             for i in range(0, len(sample_ids), batch_size)]
     return _mean_logs(logs) if logs else {}
 
 
 class StageTrainer:
-    """Runs one stage's epochs: batches, cosine LR, clipping, mixed precision, metrics, checkpoints."""
+    """Runs one stage's epochs: batches, cosine LR, clipping, mixed precision, metrics, checkpoints.
+
+    With several ranks (torchrun), each step's global batch of `batch_size` samples is cut into
+    one contiguous slice per rank; gradients are averaged, and rank 0 alone writes.
+    """
 
     def __init__(self, run_dir: Path, stage: str, model: torch.nn.Module, cfg: RunConfig, ds, split: Split,
-                 epochs: int, lr: float, progress: bool = True):
-        self.run_dir, self.stage, self.model, self.cfg = run_dir, stage, model, cfg
+                 epochs: int, lr: float, progress: bool = True, runtime: Runtime | None = None):
+        self.runtime = runtime or cpu_runtime()
+        self.ranks, self.device = self.runtime.ranks, self.runtime.device
+        self.run_dir, self.stage, self.model, self.cfg = run_dir, stage, model.to(self.device), cfg
         self.ds, self.split, self.epochs, self.lr = ds, split, epochs, lr
-        self.progress = progress
+        self.progress = progress and self.ranks.main
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(self.params, lr=lr, weight_decay=cfg.train.weight_decay)
+        self.scaler = self.runtime.precision.grad_scaler()
         self.folder = run_dir / stage
         n = len(split.train)
         if n == 0:
             raise ValueError("no training samples")
+        world = self.ranks.world
         self.batch_size = min(cfg.train.batch_size, n)
+        if self.batch_size % world:
+            raise UsageError(f"--batch-size {self.batch_size}: the global batch must divide evenly over "
+                             f"{world} processes")
         self.steps_per_epoch = cfg.train.steps_per_epoch or max(1, n // self.batch_size)
         self.total_steps = self.steps_per_epoch * epochs
+        if self.ranks.rank > 0:
+            # the model is built (same seed, same weights everywhere); augmentation and dropout now
+            # draw differently on every rank, rank 0 as a single process would
+            torch.manual_seed(cfg.train.seed * 1_000_003 + self.ranks.rank)
 
-    def _batches(self):
-        """Sample ids for one epoch: a fresh permutation (repeated if steps_per_epoch asks for more)."""
+    def _order(self, epoch: int) -> np.ndarray:
+        """The epoch's sample order, from its own generator: every rank draws the same one, whatever
+        else each rank has drawn (augmentation, VQ restarts), and a resumed run draws it again."""
         n = len(self.split.train)
         needed = self.steps_per_epoch * self.batch_size
-        order = torch.cat([torch.randperm(n) for _ in range(math.ceil(needed / n))])[:needed].numpy()
+        stream = (self.cfg.train.seed * 2 + (self.stage == "policy")) * 1_000_003 + epoch
+        generator = torch.Generator().manual_seed(stream)
+        return torch.cat([torch.randperm(n, generator=generator) for _ in range(math.ceil(needed / n))])[:needed].numpy()
+
+    def _batches(self, epoch: int):
+        """This rank's sample ids for each step: its contiguous slice of the global batch."""
+        order = self._order(epoch)
+        per_rank = self.batch_size // self.ranks.world
         for i in range(self.steps_per_epoch):
-            yield self.split.train[order[i * self.batch_size:(i + 1) * self.batch_size]]
+            start = i * self.batch_size + self.ranks.rank * per_rank
+            yield self.split.train[order[start:start + per_rank]]
+
+    def _resume(self) -> tuple[int, int, dict | None]:
+        state = stage_state(self.folder)
+        if state is None:
+            return 0, 0, None
+        state = load_stage(self.folder, self.model, self.optimizer)
+        saved_world = state.get("world_size", 1)
+        if saved_world != self.ranks.world and not state.get("done"):
+            raise UsageError(f"{self.folder}: trained with {saved_world} process(es); resume it with "
+                             f"--nproc {saved_world} (got {self.ranks.world})")
+        rng = load_rng(self.folder)
+        mine = rng.get(f"torch.rank{self.ranks.rank}", rng.get("torch"))
+        if mine is not None:
+            torch.set_rng_state(mine)
+        if self.device.type == "cuda" and f"cuda.rank{self.ranks.rank}" in rng:
+            torch.cuda.set_rng_state(rng[f"cuda.rank{self.ranks.rank}"], self.device)
+        if self.scaler is not None and "grad_scaler" in state:
+            self.scaler.load_state_dict(state["grad_scaler"])
+        return state["epoch"], state["step"], state
+
+    def _rng_states(self) -> dict[str, torch.Tensor]:
+        """Every rank's RNG state; rank 0 saves them all (one process: the usual single "torch" key)."""
+        if not self.ranks.active:
+            states = {"torch": torch.get_rng_state()}
+        else:
+            states = {f"torch.rank{r}": s for r, s in enumerate(gather_rng_states(self.device))}
+        if self.device.type == "cuda":
+            cuda = torch.cuda.get_rng_state(self.device)
+            states.update({f"cuda.rank{r}": s for r, s in enumerate(
+                gather_rng_states(self.device, cuda) if self.ranks.active else [cuda])})
+        return states
+
+    def _step(self, batch: dict, epoch: int, step_loss) -> tuple[torch.Tensor, dict]:
+        with sharded_batch(self.ranks.active), self.runtime.precision.autocast():
+            loss, entry = step_loss(batch, epoch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{self.stage}: loss became {loss.item()}")
+        self.optimizer.zero_grad(set_to_none=True)
+        (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
+        if self.ranks.active:
+            average_gradients(self.params, self.ranks.world)
+        if self.scaler is not None:
+            self.scaler.unscale_(self.optimizer)
+        if self.cfg.train.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
+        if self.scaler is not None:
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+        else:
+            self.optimizer.step()
+        if self.ranks.active:
+            broadcast_buffers(self.model)
+        return loss, entry
 
     def run(self, step_loss: Callable[[dict, int], tuple[torch.Tensor, dict]],
             validate: Callable[[int], dict], after_epoch: Callable[[int], dict] | None = None) -> dict:
-        start_epoch, step = 0, 0
-        state = stage_state(self.folder)
+        start_epoch, step, state = self._resume()
         if state is not None:
-            state = load_stage(self.folder, self.model, self.optimizer)
-            start_epoch, step = state["epoch"], state["step"]
             if state.get("done"):
                 return state
             log.info("%s: resuming %s at epoch %d/%d", self.run_dir, self.stage, start_epoch, self.epochs)
-        # a kill between an epoch's metrics line and its checkpoint left a record of an epoch trained again
-        truncate_metrics(self.run_dir, self.stage, start_epoch)
-        precision = resolve_precision(self.cfg.train.precision, torch.device("cpu"))
-        log.info("%s: %s in %s (%s)", self.stage, "cpu", precision.name, precision.reason)
+        elif self.ranks.active:
+            broadcast_parameters(self.model)
+        if self.ranks.main:
+            # a kill between an epoch's metrics line and its checkpoint left a record of an epoch trained again
+            truncate_metrics(self.run_dir, self.stage, start_epoch)
+        log.info("%s: training on %s", self.stage, self.runtime.describe())
         min_lr = self.lr * self.cfg.train.min_lr_ratio
         bar = Progress(self.total_steps, f"{self.stage}", unit="step", enabled=self.progress)
         bar.n = step
@@ -139,35 +222,38 @@ class StageTrainer:
                 t0 = time.monotonic()
                 self.model.train()
                 logs = []
-                for ids in self._batches():
+                for ids in self._batches(epoch):
                     for group in self.optimizer.param_groups:
                         group["lr"] = cosine_lr(step, self.total_steps, self.lr, min_lr)
-                    batch = to_tensors(self.ds.batch(ids))
-                    with precision.autocast():
-                        loss, entry = step_loss(batch, epoch)
-                    if not torch.isfinite(loss):
-                        raise FloatingPointError(f"{self.stage}: loss became {loss.item()} at step {step}")
-                    self.optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if self.cfg.train.grad_clip > 0:
-                        torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
-                    self.optimizer.step()
+                    batch = to_device(to_tensors(self.ds.batch(ids)), self.device)
+                    try:
+                        loss, entry = self._step(batch, epoch, step_loss)
+                    except FloatingPointError as err:
+                        raise FloatingPointError(f"{err} at step {step}") from None
                     step += 1
                     entry["loss"] = loss.item()
                     logs.append(entry)
                     bar.update(1, epoch=epoch + 1, loss=entry["loss"])
                 self.model.eval()
-                record = {"stage": self.stage, "epoch": epoch + 1, "step": step,
-                          "time_s": round(time.monotonic() - t0, 3), "lr": self.optimizer.param_groups[0]["lr"],
-                          **{f"train/{k}": v for k, v in _mean_logs(logs).items()},
-                          **{f"val/{k}": v for k, v in validate(epoch).items()}}
-                if after_epoch is not None:
-                    record.update(after_epoch(epoch))
-                append_metrics(self.run_dir, record)
-                bar.set(**{k.replace("/", "_"): v for k, v in record.items() if k in self._shown})
-                save_stage(self.folder, self.model, self.optimizer,
-                           {"epoch": epoch + 1, "step": step, "done": epoch + 1 == self.epochs,
-                            "metrics": record})
+                train_logs = _mean_logs(logs)
+                if self.ranks.active:
+                    train_logs = mean_over_ranks(train_logs, self.device)
+                rng = self._rng_states()
+                record = {}
+                if self.ranks.main:
+                    record = {"stage": self.stage, "epoch": epoch + 1, "step": step,
+                              "time_s": round(time.monotonic() - t0, 3), "lr": self.optimizer.param_groups[0]["lr"],
+                              **{f"train/{k}": v for k, v in train_logs.items()},
+                              **{f"val/{k}": v for k, v in validate(epoch).items()}}
+                    if after_epoch is not None:
+                        record.update(after_epoch(epoch))
+                    append_metrics(self.run_dir, record)
+                    bar.set(**{k.replace("/", "_"): v for k, v in record.items() if k in self._shown})
+                    extra = {"grad_scaler": self.scaler.state_dict()} if self.scaler is not None else {}
+                    save_stage(self.folder, self.model, self.optimizer,
+                               {"epoch": epoch + 1, "step": step, "done": epoch + 1 == self.epochs,
+                                "world_size": self.ranks.world, "metrics": record, **extra}, rng=rng)
+                barrier(self.ranks)  # nobody reads the checkpoint (or starts Stage II) before rank 0 wrote it
         return {"epoch": self.epochs, "step": step, "done": True, "metrics": record}
 
     _shown = ("val/recon_l1", "train/recon_l1", "train/retrieval_top1", "train/token_acc", "val/token_acc",
@@ -175,17 +261,17 @@ class StageTrainer:
 
 
 def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split,
-                    progress: bool = True) -> SkillModel:
+                    progress: bool = True, runtime: Runtime | None = None) -> SkillModel:
     torch.manual_seed(cfg.train.seed)
     model = SkillModel(cfg, meta)
     trainer = StageTrainer(run_dir, "tokenizer", model, cfg, ds, split, cfg.train.tokenizer_epochs,
-                           cfg.train.lr, progress)
+                           cfg.train.lr, progress, runtime)
 
     def validate(epoch: int) -> dict:
         # without held-out episodes, report on a fixed spread of 256 training samples (cheap, comparable)
         ids = split.val if len(split.val) else split.train[np.linspace(0, len(split.train) - 1,
                                                                        min(256, len(split.train))).astype(int)]
-        logs = evaluate_in_batches(model.evaluate, ds, ids, 256)
+        logs = evaluate_in_batches(model.evaluate, ds, ids, 256, trainer.device)
         warn_if_collapsed(epoch, logs, cfg.train.lr)
         return logs
 
@@ -205,12 +291,14 @@ def warn_if_collapsed(epoch: int, logs: dict, lr: float) -> None:
 
 
 def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Split, skill: SkillModel | None,
-                 evaluator=None, progress: bool = True) -> torch.nn.Module:
+                 evaluator=None, progress: bool = True, runtime: Runtime | None = None) -> torch.nn.Module:
+    """`skill` is the Stage I model on the CPU (None for BC); the policy is built there and moved to the
+    runtime's device."""
     # a seed of its own, so Stage II is the same whether Stage I ran in this process or not
     torch.manual_seed(cfg.train.seed + 1)
     policy = build_policy(cfg, meta, skill)
     trainer = StageTrainer(run_dir, "policy", policy, cfg, ds, split, cfg.train.policy_epochs,
-                           cfg.train.policy_lr, progress)
+                           cfg.train.policy_lr, progress, runtime)
     head = cfg.head
 
     def step_loss(batch: dict, epoch: int):
@@ -221,7 +309,7 @@ def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Sp
     def validate(epoch: int) -> dict:
         if not len(split.val):
             return {}
-        return evaluate_in_batches(policy.evaluate, ds, split.val, 256)
+        return evaluate_in_batches(policy.evaluate, ds, split.val, 256, trainer.device)
 
     def after_epoch(epoch: int) -> dict:
         if evaluator is None or not evaluator.due(epoch + 1, cfg.train.policy_epochs):
