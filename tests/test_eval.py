@@ -5,18 +5,14 @@ import json
 import pytest
 
 from arpctl.cli import main
-from mw_fixtures import TASK, TINY, collect_demos
+from mw_fixtures import TASK, TINY, train_tiny
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    root = tmp_path_factory.mktemp("eval")
-    demos = collect_demos(root)
-    run = root / "run"
     # evaluation every policy epoch during training: 2 epochs -> 2 evaluations of 1 episode
-    assert main(["train", str(demos), "--out", str(run), *TINY, "--tokenizer-epochs", "1", "--policy-epochs", "2",
-                 "--steps-per-epoch", "2", "--eval-every", "1", "--eval-episodes", "1"]) == 0
-    return demos, run
+    return train_tiny(tmp_path_factory.mktemp("eval"), "--tokenizer-epochs", "1", "--policy-epochs", "2",
+                      "--steps-per-epoch", "2", "--eval-every", "1", "--eval-episodes", "1")
 
 
 def test_periodic_evaluation_reports_top5_score(trained):

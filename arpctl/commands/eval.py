@@ -2,6 +2,7 @@
 
   arpctl eval runs/arp --env metaworld --task reach-v3 --episodes 20 --seed 0 --video
   arpctl eval runs/arp --dataset data/libero-object          # held-out episodes, offline metrics
+  arpctl eval runs/arp --task reach-v3 --episodes 50 --eval-workers 8 --device cuda   # a GPU box
 
 Meta-World: one JSON line per episode on stdout, then a summary line ({"summary": true, ...}).
 Offline: one JSON document with token accuracy and action error before/after refinement.
@@ -27,6 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="save rollouts as mp4 (in DIR, default RUN/videos)")
     p.add_argument("--all-episodes", action="store_true",
                    help="offline: score every episode of --dataset, not only the held-out ones")
+    p.add_argument("--device", default="auto", help="auto (CUDA when there is one), cpu, cuda or cuda:N [auto]")
+    p.add_argument("--eval-workers", type=int, default=0, metavar="N",
+                   help="run episodes in N simulator processes (one renderer each) and plan for all of "
+                        "them in one policy batch; the records are those of a serial run [0: in this process]")
     p.add_argument("--no-progress", action="store_true")
 
 

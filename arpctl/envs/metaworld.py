@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import atexit
 import difflib
+import functools
 import logging
 import os
 import weakref
@@ -208,18 +209,20 @@ class MetaWorldEnv:
         self.close()
 
 
-def metaworld_env_factory(meta):
+def metaworld_env_factory(meta, max_steps: int = MAX_STEPS):
     """`task -> MetaWorldEnv` rendering what a dataset recorded (DatasetMeta): its cameras, its image size.
 
     Meta-World renders every camera at one square size; a dataset whose cameras differ (or are not
-    square) cannot be rendered as recorded, and is refused before any episode.
+    square) cannot be rendered as recorded, and is refused before any episode. The factory is a
+    partial of a module-level function, so it pickles into `--eval-workers` processes.
     """
     shapes = {camera: tuple(meta.image_shapes[camera]) for camera in meta.cameras}
     if len(set(shapes.values())) > 1 or any(h != w for h, w in shapes.values()):
         sizes = ", ".join(f"{c} {h}x{w}" for c, (h, w) in shapes.items())
         raise UsageError(f"Meta-World renders every camera at one square size; the run's cameras are {sizes}")
     size = next(iter(shapes.values()))[0]
+    return functools.partial(_make_env, cameras=list(meta.cameras), image_size=size, max_steps=max_steps)
 
-    def make(task: str):
-        return MetaWorldEnv(task, camera=list(meta.cameras), image_size=size)
-    return make
+
+def _make_env(task: str, cameras: list[str], image_size: int, max_steps: int) -> MetaWorldEnv:
+    return MetaWorldEnv(task, camera=cameras, image_size=image_size, max_steps=max_steps)

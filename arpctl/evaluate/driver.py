@@ -14,16 +14,22 @@ from arpctl.train.run_folder import load_policy, read_run_config, stage_done
 log = logging.getLogger("arpctl")
 
 
-def load_finished_policy(run_dir: Path):
+def load_finished_policy(run_dir: Path, device: str = "cpu"):
+    """The run's policy on `device` (auto|cpu|cuda|cuda:N), wherever it was trained."""
+    from arpctl.config import check_device_name
+    from arpctl.train.devices import resolve_device
+
+    check_device_name(device)
+    where = resolve_device(device)  # before loading: no CUDA is a one-line error
     cfg, meta, _ = read_run_config(run_dir)
     if not stage_done(run_dir, "policy"):
         raise ArpctlError(f"{run_dir}: the policy stage is not finished (train it, or --resume the run)")
-    return cfg, meta, load_policy(run_dir, cfg, meta)
+    return cfg, meta, load_policy(run_dir, cfg, meta).to(where)
 
 
 def evaluate_in_metaworld(args, run_dir: Path, cfg, meta, policy) -> int:
-    from arpctl.envs.metaworld import metaworld_env_factory
-    from arpctl.evaluate.rollout import evaluate_policy, summarize
+    from arpctl.envs.metaworld import check_task, metaworld_env_factory
+    from arpctl.evaluate.rollout import evaluate_policy, open_envs, summarize, task_index_of
 
     task = args.task or (meta.tasks[0] if len(meta.tasks) == 1 else None)
     if task is None:
@@ -31,7 +37,8 @@ def evaluate_in_metaworld(args, run_dir: Path, cfg, meta, policy) -> int:
     if not meta.cameras:
         raise UsageError(f"{run_dir}: the run was trained without images; Meta-World evaluation needs them")
     video_dir = None if args.video is None else Path(args.video or run_dir / "videos")
-    env = metaworld_env_factory(meta)(task)
+    task_index_of(policy, check_task(task))  # a bad task fails before any simulator starts
+    env = open_envs(metaworld_env_factory(meta), task, args.eval_workers)
     try:
         records = []
         for record in evaluate_policy(policy, env, task, args.episodes, args.seed,
@@ -68,7 +75,7 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
                              "pass --all-episodes to score the training episodes")
     else:
         ids, episodes = np.arange(len(ds)), sorted(set(np.asarray(ds.episode_index_of_sample).tolist()))
-    metrics = evaluate_in_batches(policy.evaluate, ds, ids, 256)
+    metrics = evaluate_in_batches(policy.evaluate, ds, ids, 256, next(policy.parameters()).device)
     print_json({"run": str(run_dir), "dataset": str(args.dataset), "episodes": episodes,
                 "samples": int(len(ids)), **metrics})
     return 0
@@ -82,6 +89,8 @@ def check_eval_options(args: argparse.Namespace, horizon: int | None = None) -> 
         raise UsageError(f"--episodes: expected >= 1, got {args.episodes}")
     if args.seed < 0:
         raise UsageError(f"--seed: expected >= 0, got {args.seed}")
+    if args.eval_workers < 0:
+        raise UsageError(f"--eval-workers: expected 0 or more, got {args.eval_workers}")
     steps = args.execute_steps
     if steps is not None and (steps < 1 or (horizon is not None and steps > horizon)):
         expected = f"1..{horizon} (the run's chunk length)" if horizon is not None else ">= 1"
@@ -91,7 +100,7 @@ def check_eval_options(args: argparse.Namespace, horizon: int | None = None) -> 
 def evaluate_run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run)
     check_eval_options(args)
-    cfg, meta, policy = load_finished_policy(run_dir)
+    cfg, meta, policy = load_finished_policy(run_dir, args.device)
     check_eval_options(args, cfg.tokenizer.horizon)
     if args.dataset:
         return evaluate_offline(args, run_dir, cfg, meta, policy)

@@ -15,6 +15,8 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from arpctl.evaluate.workers import ChunkResult, EvalWorkers, execute_chunk
+from arpctl.train.devices import to_device
 from arpctl.train.run_folder import EVAL_FILE, top5_score
 from arpctl.util.errors import UsageError
 from arpctl.util.fsutil import atomic_write_bytes
@@ -53,33 +55,105 @@ class ObservationWindow:
         return {"images": images, "states": states, "task_index": torch.tensor([task_index])}
 
 
-def run_episode(policy, env, task_index: int, seed: int, execute_steps: int,
-                generator: torch.Generator | None = None, record_video: bool = False) -> dict:
-    if execute_steps < 1:
-        raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")  # 0 would re-plan forever
-    cameras = policy.meta.cameras
-    window = ObservationWindow(policy.cfg.train.history, cameras)
-    obs = env.reset(seed=seed)
-    window.reset(obs)
-    frames = [obs["images"][cameras[0]]] if record_video else []
-    steps, success, reward_sum, done = 0, False, 0.0, False
-    while not done:
-        chunk = policy.act(window.batch(task_index), generator=generator)[0][:execute_steps]
-        for k, action in enumerate(chunk):
-            # render only the frames the next plan looks at (or the video needs): rendering dominates
-            look = k == len(chunk) - 1 or window.history > 1
-            obs, reward, done, info = env.step(np.clip(action, -1.0, 1.0), render=look or record_video)
-            steps += 1
-            reward_sum += float(reward)
-            success = success or bool(info.get("success", False))
-            if record_video:
-                frames.append(obs["images"][cameras[0]])
-            if look:
-                window.push(obs)
-            if done:
-                break
-    return {"seed": seed, "success": success, "length": steps, "return": round(reward_sum, 3),
-            "frames": frames}
+def episode_seed(seed: int, episode: int) -> int:
+    return EVAL_SEED_OFFSET + seed * 1000 + episode
+
+
+class Episode:
+    """One rollout in progress: its observation window, its counters, its video frames."""
+
+    def __init__(self, index: int, seed: int, obs: dict, history: int, cameras: list[str], record_video: bool,
+                 device: torch.device):
+        self.index, self.seed, self.camera, self.record_video = index, seed, cameras[0], record_video
+        self.window = ObservationWindow(history, cameras)
+        self.window.reset(obs)
+        # each episode samples from its own generator: the same actions however episodes are batched
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.frames = [obs["images"][self.camera]] if record_video else []
+        self.steps, self.success, self.reward_sum, self.done = 0, False, 0.0, False
+
+    def absorb(self, result: ChunkResult) -> None:
+        for reward in result.rewards:
+            self.steps += 1
+            self.reward_sum += reward
+        self.success = self.success or result.success
+        self.done = result.done
+        self.frames += result.frames
+        for obs in result.looked:
+            self.window.push(obs)
+
+    def record(self) -> dict:
+        return {"seed": self.seed, "success": self.success, "length": self.steps,
+                "return": round(self.reward_sum, 3), "frames": self.frames}
+
+
+def policy_device(policy) -> torch.device:
+    return next(policy.parameters()).device
+
+
+def run_episode(policy, env, task_index: int, seed: int, execute_steps: int, record_video: bool = False,
+                index: int = 0) -> dict:
+    """One episode in this process's environment, planned one observation at a time."""
+    device = policy_device(policy)
+    episode = Episode(index, seed, env.reset(seed=seed), policy.cfg.train.history, policy.meta.cameras,
+                      record_video, device)
+    while not episode.done:
+        chunk = policy.act(to_device(episode.window.batch(task_index), device), generator=episode.generator)[0]
+        episode.absorb(execute_chunk(env, chunk[:execute_steps], episode.window.history, episode.camera,
+                                     record_video))
+    return episode.record()
+
+
+def samples_actions(policy) -> bool:
+    """True when acting draws random numbers (top-k token sampling, a diffusion or flow head)."""
+    return bool(policy.cfg.prior.top_k) or policy.cfg.head.name in ("ddpm", "flow")
+
+
+def _batch_of(batches: list[dict]) -> dict:
+    return {"images": {c: torch.cat([b["images"][c] for b in batches]) for c in batches[0]["images"]},
+            "states": torch.cat([b["states"] for b in batches]),
+            "task_index": torch.cat([b["task_index"] for b in batches])}
+
+
+def _episodes_in_workers(policy, workers: EvalWorkers, task_index: int, seeds: list[int], execute_steps: int,
+                         record_video: bool) -> Iterator[dict]:
+    """Episodes on N workers at once; every running episode is planned in one policy batch.
+
+    A policy that samples plans each episode alone with the episode's own generator, so that the
+    draws are those of a serial run. Yields records in episode order.
+    """
+    device = policy_device(policy)
+    history, cameras = policy.cfg.train.history, policy.meta.cameras
+    pending = list(enumerate(seeds))
+    running: dict[int, Episode] = {}          # worker -> its episode
+    finished: dict[int, dict] = {}
+    next_out = 0
+    while pending or running:
+        starting = []
+        for w in range(workers.count):
+            if w not in running and pending:
+                index, seed = pending.pop(0)
+                workers.send_reset(w, seed)
+                starting.append((w, index, seed))
+        for w, index, seed in starting:
+            running[w] = Episode(index, seed, workers.receive(w), history, cameras, record_video, device)
+        order = sorted(running)
+        batches = [to_device(running[w].window.batch(task_index), device) for w in order]
+        if samples_actions(policy):
+            chunks = [policy.act(b, generator=running[w].generator)[0] for w, b in zip(order, batches)]
+        else:
+            chunks = list(policy.act(_batch_of(batches)))
+        for w, chunk in zip(order, chunks):
+            workers.send_chunk(w, chunk[:execute_steps], history, cameras[0], record_video)
+        for w in order:
+            episode = running[w]
+            episode.absorb(workers.receive(w))
+            if episode.done:
+                finished[episode.index] = episode.record()
+                del running[w]
+        while next_out in finished:
+            yield finished.pop(next_out)
+            next_out += 1
 
 
 def summarize(records: list[dict]) -> dict:
@@ -91,15 +165,24 @@ def summarize(records: list[dict]) -> dict:
 
 def evaluate_policy(policy, env, task: str, episodes: int, seed: int, execute_steps: int,
                     video_dir: Path | None = None, progress: bool = True) -> Iterator[dict]:
-    """Yields one record per episode (without frames); writes videos when video_dir is given."""
+    """Yields one record per episode (without frames); writes videos when video_dir is given.
+
+    `env` is an environment (episodes one after another here) or EvalWorkers (in parallel there);
+    both give the same records for the same seed.
+    """
+    if execute_steps < 1:
+        raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")  # 0 would re-plan forever
     task_index = task_index_of(policy, task)
-    generator = torch.Generator().manual_seed(seed)
     policy.eval()
+    seeds = [episode_seed(seed, i) for i in range(episodes)]
+    record_video = video_dir is not None
+    if isinstance(env, EvalWorkers):
+        stream = _episodes_in_workers(policy, env, task_index, seeds, execute_steps, record_video)
+    else:
+        stream = (run_episode(policy, env, task_index, s, execute_steps, record_video, i) for i, s in enumerate(seeds))
     with Progress(episodes, f"eval {task}", unit="ep", enabled=progress) as bar:
         successes = 0
-        for i in range(episodes):
-            record = run_episode(policy, env, task_index, EVAL_SEED_OFFSET + seed * 1000 + i, execute_steps,
-                                 generator, record_video=video_dir is not None)
+        for i, record in enumerate(stream):
             frames = record.pop("frames")
             if video_dir is not None:
                 from arpctl.data.video import write_video
@@ -111,14 +194,20 @@ def evaluate_policy(policy, env, task: str, episodes: int, seed: int, execute_st
             yield {"episode": i, "task": task, **record}
 
 
+def open_envs(env_factory, task: str, workers: int):
+    """N simulator worker processes, or (0 or 1) one environment in this process."""
+    return EvalWorkers(env_factory, task, workers) if workers > 1 else env_factory(task)
+
+
 class PeriodicEvaluator:
     """Meta-World evaluation every N policy epochs (and after the last), logged to RUN/eval.jsonl."""
 
     def __init__(self, run_dir: Path, task: str, every: int, episodes: int, seed: int, execute_steps: int,
-                 env_factory, progress: bool = True):
+                 env_factory, progress: bool = True, workers: int = 0):
         self.path = Path(run_dir) / EVAL_FILE
         self.task, self.every, self.episodes, self.seed = task, every, episodes, seed
         self.execute_steps, self.env_factory, self.progress = execute_steps, env_factory, progress
+        self.workers = workers
         self.env = None
 
     def due(self, epoch: int, total_epochs: int) -> bool:
@@ -136,7 +225,7 @@ class PeriodicEvaluator:
     def evaluate(self, policy, epoch: int) -> dict:
         if self.env is None:
             # one simulator per process, reused: a second EGL context is the black-frame pitfall
-            self.env = self.env_factory(self.task)
+            self.env = open_envs(self.env_factory, self.task, self.workers)
         records = list(evaluate_policy(policy, self.env, self.task, self.episodes, self.seed,
                                        self.execute_steps, progress=self.progress))
         # the per-episode outcomes (in evaluation-seed order) are what ablation tables bootstrap
@@ -166,4 +255,5 @@ def make_evaluator(run_dir: Path, cfg, meta, progress: bool) -> PeriodicEvaluato
         raise UsageError(f"--eval-task {task!r}: the dataset's tasks are {', '.join(meta.tasks)}")
     check_task(task)
     return PeriodicEvaluator(run_dir, task, cfg.train.eval_every, cfg.train.eval_episodes, cfg.train.seed,
-                             cfg.train.execute_steps, metaworld_env_factory(meta), progress)
+                             cfg.train.execute_steps, metaworld_env_factory(meta), progress,
+                             cfg.train.eval_workers)
