@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from arpctl.cli import main
-from mw_fixtures import TASK
+from mw_fixtures import TASK, TINY_SET
 
 SPEC = """
 title = "Tiny head ablation"
@@ -35,12 +35,6 @@ label = "IRH"
 args = ["--head", "irh"]
 default = true
 """
-
-TINY_SET = [f"--set={kv}" for kv in (
-    "tokenizer.width=32", "tokenizer.encoder_layers=1", "tokenizer.decoder_layers=1", "prior.dim=32",
-    "prior.layers=1", "prior.heads=2", "vision.channels=[8,16]", "vision.visual_dim=32",
-    "vision.state_dim_hidden=16", "head.hidden=32", "head.layers=2", "align.proj_dim=16",
-    "train.batch_size=16", "train.steps_per_epoch=2")]
 
 
 @pytest.fixture(scope="module")

@@ -40,7 +40,7 @@ BUDGETS = {
     "paper": {"tokenizer_epochs": 100, "policy_epochs": 100, "eval_every": 10, "eval_episodes": 20},
 }
 # Stage I options: cells agreeing on all of these (and on the seed) can share one tokenizer
-STAGE_ONE_FLAGS = ("--quantizer", "--fsq-levels", "--vq-codebook-size", "--vq-commitment", "--lfq-bits",
+STAGE_ONE_FLAGS = ("--preset", "--quantizer", "--fsq-levels", "--vq-codebook-size", "--vq-commitment", "--lfq-bits",
                    "--lfq-entropy-weight", "--decoder", "--align-weight", "--align-temperature", "--horizon",
                    "--downsample", "--tokenizer-epochs", "--lr", "--history", "--batch-size",
                    "--val-episodes", "--steps-per-epoch", "--seed")
@@ -197,16 +197,22 @@ def evaluation_sample(seed: int, records: list[dict]):
 PREPARE = "prepare"  # the plan's first line: write the ablation folder, collect its demos
 
 
-def plan_lines(cells: list[Cell], prepare: list[str], prepared: bool) -> list[dict]:
+def wave_of(cell: Cell) -> int:
+    """1: trains its own Stage I (after wave 0, `prepare`); 2: starts from a wave-1 cell's Stage I."""
+    return 1 if cell.tokenizer_from is None else 2
+
+
+def plan_lines(cells: list[Cell], prepare: list[str], prepared: bool, runtime: list[str] = ()) -> list[dict]:
     """One JSON-able record per step, in waves: wave 0 `prepare` (the ablation folder and its data),
-    wave 1 the cells that train a Stage I, wave 2 the cells that reuse one (after their owner)."""
+    wave 1 the cells that train a Stage I, wave 2 the cells that reuse one (after their owner).
+    `runtime` (e.g. --device cuda) is added to the cells' commands."""
     lines = [{"cell": PREPARE, "wave": 0, "after": None, "finished": prepared,
               "command": " ".join(shlex.quote(a) for a in prepare)}]
     for cell in cells:
-        commands = [cell.train_command()]
+        commands = [cell.train_command() + list(runtime)]
         if cell.eval_command():
-            commands.append(cell.eval_command() + [">", str(cell.folder / OFFLINE)])
-        lines.append({"cell": cell.id, "wave": 1 if cell.tokenizer_from is None else 2,
+            commands.append(cell.eval_command() + list(runtime) + [">", str(cell.folder / OFFLINE)])
+        lines.append({"cell": cell.id, "wave": wave_of(cell),
                       "after": PREPARE if cell.tokenizer_from is None else
                       next(c.id for c in cells if c.folder == cell.tokenizer_from),
                       "finished": cell_finished(cell),
@@ -219,24 +225,32 @@ def _arpctl() -> list[str]:
     return [sys.executable, "-m", "arpctl"]
 
 
-def run_cell(cell: Cell, threads: int) -> subprocess.Popen:
-    """Start a cell's training (and offline scoring) as a child process; its log goes to cell/log.txt."""
-    cell.folder.parent.mkdir(parents=True, exist_ok=True)
-    resume = ["--resume"] if (cell.folder / "config.json").is_file() else []
-    train = _arpctl() + cell.train_command()[1:] + ["--threads", str(threads)] + resume
-    script = [shlex.join(train)]
+def cell_script(cell: Cell, arpctl: str, runtime: list[str] = (), threads: int | None = None) -> str:
+    """The bash line that trains a cell (resuming it when it has a config) and scores it offline
+    when it has no simulator. `arpctl` is inserted as written (a path, or `$ARPCTL` in a batch
+    script); `runtime` (e.g. --device cuda) reaches both commands and is not part of the plan."""
+    folder = shlex.quote(str(cell.folder))
+    extra = list(runtime) + (["--threads", str(threads)] if threads else [])
+    parts = [f"{arpctl} {shlex.join(cell.train_command()[1:] + extra)} "
+             f"$(test -f {folder}/config.json && echo --resume)"]
     if cell.eval_command():
-        offline = cell.folder / OFFLINE
-        script.append(f"{shlex.join(_arpctl() + cell.eval_command()[1:])} > {shlex.quote(str(offline))}.tmp "
-                      f"&& mv {shlex.quote(str(offline))}.tmp {shlex.quote(str(offline))}")
+        offline = shlex.quote(str(cell.folder / OFFLINE))
+        parts.append(f"{arpctl} {shlex.join(cell.eval_command()[1:] + list(runtime))} > {offline}.tmp "
+                     f"&& mv {offline}.tmp {offline}")
+    return " && ".join(parts)
+
+
+def run_cell(cell: Cell, threads: int, runtime: list[str] = ()) -> subprocess.Popen:
+    """Start a cell's training (and offline scoring) as a child process; its log goes beside its folder."""
+    cell.folder.parent.mkdir(parents=True, exist_ok=True)
     log_path = cell.folder.parent / f".{cell.folder.name}.log"
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     with open(log_path, "ab") as log_file:
-        return subprocess.Popen(["bash", "-c", " && ".join(script)], stdout=log_file, stderr=subprocess.STDOUT,
-                                env=env)
+        return subprocess.Popen(["bash", "-c", cell_script(cell, shlex.join(_arpctl()), runtime, threads)],
+                                stdout=log_file, stderr=subprocess.STDOUT, env=env)
 
 
-def run_cells(cells: list[Cell], jobs: int, progress: bool = True) -> list[str]:
+def run_cells(cells: list[Cell], jobs: int, progress: bool = True, runtime: list[str] = ()) -> list[str]:
     """Run every unfinished cell, `jobs` at a time, owners before the cells that reuse their Stage I.
 
     Returns the ids of the cells that failed (their logs are beside their folders).
@@ -260,7 +274,7 @@ def run_cells(cells: list[Cell], jobs: int, progress: bool = True) -> list[str]:
                 cell = ready.pop(0)
                 todo.remove(cell)
                 log.debug("starting %s", cell.id)
-                running[cell.id] = (cell, run_cell(cell, threads))
+                running[cell.id] = (cell, run_cell(cell, threads, runtime))
             if not running:
                 continue
             finished_id = _wait_any(running, lambda: bar.refresh(running=_running_status(running)))
@@ -360,7 +374,7 @@ def describe_failures(failed: list[str]) -> str:
     return f"{len(failed)} cell(s) failed: {', '.join(failed[:5])}" + (" ..." if len(failed) > 5 else "")
 
 
-def dump_plan(cells: list[Cell], prepare: list[str], prepared: bool, stream=None) -> None:
+def dump_plan(cells: list[Cell], prepare: list[str], prepared: bool, stream=None, runtime: list[str] = ()) -> None:
     stream = stream or sys.stdout
-    for line in plan_lines(cells, prepare, prepared):
+    for line in plan_lines(cells, prepare, prepared, runtime):
         stream.write(json.dumps(line) + "\n")

@@ -19,7 +19,7 @@ log = logging.getLogger("arpctl")
 
 def _options(args: argparse.Namespace) -> list[str]:
     """Flags every cell's `arpctl train` gets on top of the budget's (later flags win)."""
-    options = []
+    options = ["--preset", args.preset] if args.preset else []
     for flag in ("tokenizer_epochs", "policy_epochs", "eval_every", "eval_episodes"):
         value = getattr(args, flag)
         if value is not None:
@@ -27,6 +27,32 @@ def _options(args: argparse.Namespace) -> list[str]:
     for assignment in args.set:
         options += ["--set", assignment]
     return options
+
+
+def _runtime(args: argparse.Namespace) -> list[str]:
+    """Flags that choose where cells compute, not what they learn: kept out of the plan."""
+    runtime = []
+    if args.device:
+        from arpctl.config import check_device_name
+
+        check_device_name(args.device)
+        runtime += ["--device", args.device]
+    if args.eval_workers is not None:
+        if args.eval_workers < 0:
+            raise UsageError(f"--eval-workers: expected 0 or more, got {args.eval_workers}")
+        runtime += ["--eval-workers", str(args.eval_workers)]
+    return runtime
+
+
+def _emit_target(args: argparse.Namespace) -> Path | None:
+    if not args.emit:
+        return None
+    kind, folder = args.emit
+    if kind != "slurm":
+        raise UsageError(f"--emit: expected `--emit slurm DIR`, got {kind!r}")
+    if args.plan:
+        raise UsageError("--emit and --plan: choose one")
+    return Path(folder)
 
 
 def _simulator_task(dataset: Path, offline: bool) -> str:
@@ -57,13 +83,16 @@ def _columns(args: argparse.Namespace, root: Path) -> list[Column]:
     raise UsageError("ablate: give --dataset D... or --task T...")
 
 
-def _prepare_command(args: argparse.Namespace) -> list[str]:
-    """The `arpctl ablate` line that writes this ablation's folder and collects its demos (plan wave 0)."""
+def _prepare_command(args: argparse.Namespace, force: bool | None = None) -> list[str]:
+    """The `arpctl ablate` line that writes this ablation's folder and collects its demos (plan wave 0).
+
+    `force`: whether it starts the ablation again (default: as --force was given)."""
+    force = args.force if force is None else force
     source = ["--dataset", *(str(Path(d).resolve()) for d in args.dataset)] if args.dataset else ["--task", *args.task]
     return ["arpctl", "ablate", args.table, *source, "--out", str(args.out), "--seeds", str(args.seeds),
             "--budget", args.budget, *_options(args), "--episodes", str(args.episodes),
             "--image-size", str(args.image_size), *(["--offline"] if args.offline else []),
-            *(f"--baseline={name}" for name in args.baseline), *(["--force"] if args.force else []),
+            *(f"--baseline={name}" for name in args.baseline), *(["--force"] if force else []),
             "--prepare", "--no-progress"]
 
 
@@ -172,23 +201,41 @@ def ablate_from_args(args: argparse.Namespace) -> int:
         raise UsageError(f"--image-size: expected an even number >= 8, got {args.image_size}")
     if args.plan and args.prepare:
         raise UsageError("--plan and --prepare conflict: --plan runs nothing, --prepare writes the folder")
+    if args.emit and args.prepare:
+        raise UsageError("--emit and --prepare conflict: --emit writes only the scripts, whose first job prepares")
     if args.table.endswith(".toml"):
         args.table = str(Path(args.table).resolve())  # cells reload the spec from the manifest
     spec = load_spec(args.table)
     baselines = check_baselines([*spec.baselines, *args.baseline], "--baseline")
     root = Path(args.out)
+    runtime = _runtime(args)
+    emit = _emit_target(args)
     # every check that can refuse comes before anything is written, collected or deleted
+    if args.device and not args.plan and emit is None:
+        from arpctl.train.devices import resolve_device
+
+        resolve_device(args.device)  # here, not in every cell: CUDA asked for and absent is one line
     check_not_an_input(root, args.dataset or [])
     _check_folder(root, args.force)
     columns = _columns(args, root)
     plan = Plan(args.table, columns, args.seeds, args.budget, _options(args), baselines)
     stored = False
-    if not args.force:  # --force starts again: what the folder holds does not count
+    if not args.force or emit is not None:  # --force starts again: what the folder holds does not count
         plan, stored = check_plan(root, plan)
     cells = build_cells(plan, spec, root)
     check_cell_options(cells)
+    prepared = stored and not _to_collect(columns, args)
     if args.plan:  # runs nothing: the first printed line (--prepare) writes the folder and collects
-        dump_plan(cells, _prepare_command(args), stored and not _to_collect(columns, args))
+        dump_plan(cells, _prepare_command(args), prepared, runtime=runtime)
+        return 0
+    if emit is not None:  # writes only DIR: its first job (--prepare) writes the folder and collects
+        from arpctl.ablate.slurm import emit_slurm
+
+        prepare = None if prepared else _prepare_command(args, force=False)  # --force: replace DIR, no more
+        summary = emit_slurm(cells, emit, f"arpctl-{spec.name}", prepare, runtime, force=args.force)
+        print(summary["submit"])
+        log.info("%s: waves %s (%d cell(s) already finished); submit with %s", summary["dir"],
+                 summary["waves"], summary["finished"], summary["submit"])
         return 0
     if args.force and not is_free(root):
         log.info("%s: --force: deleting the ablation to start again", root)
@@ -198,7 +245,7 @@ def ablate_from_args(args: argparse.Namespace) -> int:
     if args.prepare:
         log.info("%s: prepared (%d cells planned)", root, len(cells))
         return 0
-    failed = run_cells(cells, args.jobs, progress=not args.no_progress)
+    failed = run_cells(cells, args.jobs, progress=not args.no_progress, runtime=runtime)
     print_table(plan, spec, cells, args.format)
     if args.plot:
         plot_ablation(root, plan, spec, cells)

@@ -6,6 +6,7 @@
   arpctl ablate core --task reach-v3 --out abl/core --plan | jq -r .command   # for a scheduler
   arpctl ablate core --task reach-v3 --seeds 3 --baseline bc --out abl/core   # + a BC baseline row
   arpctl ablate table abl/core --format latex                         # reprint from finished cells
+  arpctl ablate core --task reach-v3 --out abl/core --device cuda --emit slurm abl/slurm  # then abl/slurm/submit.sh
 
 Tables: core (alignment x IRH), quantizer (VQ, LFQ, Obs-Cond., FSQ), head (MLP, DDPM, flow, IRH),
 irh-steps (1, 2, 3, 5). Cells are normal run folders under --out/cells; finished cells are reused,
@@ -37,6 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy-epochs", type=int, help="override the budget's Stage II epochs")
     p.add_argument("--eval-every", type=int, help="override the budget's evaluation interval (policy epochs)")
     p.add_argument("--eval-episodes", type=int, help="override the budget's episodes per evaluation")
+    p.add_argument("--preset", choices=["cpu", "quest", "paper"], help="every cell's named sizes (see train) [cpu]")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every cell")
     p.add_argument("--episodes", type=int, default=10, help="with --task: scripted demos per task [10]")
     p.add_argument("--image-size", type=int, default=128, help="with --task: camera resolution [128]")
@@ -50,6 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="print one JSON line per step (its exact command, its wave) and run or write nothing")
     p.add_argument("--prepare", action="store_true",
                    help="write the ablation folder and collect its demos, train nothing (the plan's first step)")
+    p.add_argument("--emit", nargs=2, metavar=("slurm", "DIR"),
+                   help="write DIR/wave-<w>.sbatch (one array job per wave) and DIR/submit.sh, which queues "
+                        "them in order (the shared tokenizers first), and run nothing")
+    p.add_argument("--device", help="every cell's training and scoring: auto, cpu, cuda or cuda:N [auto]")
+    p.add_argument("--eval-workers", type=int, metavar="N",
+                   help="every cell's Meta-World evaluations run in N simulator processes [0]")
     p.add_argument("--format", choices=["markdown", "csv", "json", "latex"], default="markdown", help="[markdown]")
     p.add_argument("--plot", action="store_true", help="training curves of every cell; for core also a t-SNE figure")
     p.add_argument("--force", action="store_true", help="delete an existing --out and start again")
