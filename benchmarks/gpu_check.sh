@@ -5,11 +5,11 @@
 # Prints one JSON document on stdout; logs go to stderr and $WORK. Under 5 minutes on an H100.
 #
 #   benchmarks/gpu_check.sh                  # needs CUDA; exits 1 with one line without it
-#   DEVICE=cpu STEPS=2 EPOCHS=2 BATCH=8 IMAGE=32 EPISODES=2 benchmarks/gpu_check.sh   # plumbing only
+#   DEVICE=cpu STEPS=2 EPOCHS=2 BATCH=8 IMAGE=32 EPISODES=2 WORKERS=2 REPEATS=5 benchmarks/gpu_check.sh  # plumbing
 #
 # Knobs (environment): PY (python with arpctl), WORK (scratch folder), DEVICE [cuda], STEPS per
 # epoch [100], EPOCHS per stage [3], BATCH [128, QueST's], IMAGE px [128], EPISODES [16],
-# WORKERS [8], TASK [button-press-topdown-v3].
+# WORKERS [8], TASK [button-press-topdown-v3], REPEATS of the re-plan timing [100].
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || command -v python3 )}
@@ -22,6 +22,7 @@ IMAGE=${IMAGE:-128}
 EPISODES=${EPISODES:-16}
 WORKERS=${WORKERS:-8}
 TASK=${TASK:-button-press-topdown-v3}
+REPEATS=${REPEATS:-100}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 ARPCTL=("$PY" -m arpctl)
 t_start=$(date +%s)
@@ -53,7 +54,7 @@ t_eval=$(date +%s)
 eval_s=$(( $(date +%s) - t_eval ))
 "${ARPCTL[@]}" eval "$WORK/run" --dataset "$WORK/data" --device cpu > "$WORK/offline_cpu.json"
 
-"$PY" - "$WORK" "$DEVICE" "$eval_s" "$t_start" "${fp16[@]}" <<'EOF'
+"$PY" - "$WORK" "$DEVICE" "$eval_s" "$t_start" "$REPEATS" "${fp16[@]}" <<'EOF'
 import json, statistics, sys, time
 from pathlib import Path
 
@@ -62,8 +63,9 @@ import torch
 from arpctl.train.devices import resolve_precision
 from arpctl.train.run_folder import load_policy, read_run_config
 
-work, device, eval_s, t_start = Path(sys.argv[1]), sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
-fp16_run = Path(sys.argv[5]) if len(sys.argv) > 5 else None
+work, device, eval_s, t_start, repeats = Path(sys.argv[1]), sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), \
+    int(sys.argv[5])
+fp16_run = Path(sys.argv[6]) if len(sys.argv) > 6 else None
 
 
 def speed(run, stage):
@@ -79,7 +81,7 @@ def speed(run, stage):
             "steps_timed": steps, "last": {k: v for k, v in recs[-1].items() if k.startswith(("train/loss", "val/"))}}
 
 
-def replan_ms(run, device, repeats=100):
+def replan_ms(run, device, repeats):
     cfg, meta, _ = read_run_config(run)
     policy = load_policy(run, cfg, meta).to(device)
     h, w = meta.image_shape
@@ -89,11 +91,12 @@ def replan_ms(run, device, repeats=100):
              "task_index": torch.zeros(1, dtype=torch.long, device=device)}
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     times = []
-    for i in range(repeats + 10):
+    warmup = min(10, repeats)
+    for i in range(repeats + warmup):
         sync(); t0 = time.perf_counter()
         policy.act(batch)   # ends in .cpu(): the chunk is on the host, as the robot needs it
         sync()
-        if i >= 10:
+        if i >= warmup:
             times.append((time.perf_counter() - t0) * 1e3)
     return {"median_ms": round(statistics.median(times), 3), "min_ms": round(min(times), 3)}
 
@@ -109,7 +112,7 @@ report = {
     "batch_size": read_run_config(work / "run")[0].train.batch_size,
     "stage1": speed(work / "run", "tokenizer"), "stage2": speed(work / "run", "policy"),
     "stage1_fp16": speed(fp16_run, "tokenizer") if fp16_run else None,
-    "replan": replan_ms(work / "run", device),
+    "replan": replan_ms(work / "run", device, repeats),
     "eval": {"episodes": summary["episodes"], "success_rate": summary["success_rate"], "wall_s": eval_s},
     "offline_on_cpu": json.loads((work / "offline_cpu.json").read_text()),
     "total_s": round(time.time() - t_start, 1),
