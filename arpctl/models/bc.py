@@ -59,7 +59,7 @@ class BCPolicy(nn.Module):
 
     @torch.inference_mode()
     def act(self, batch: dict, generator: torch.Generator | None = None) -> np.ndarray:
-        return self.normalizer.unnormalize_actions(self(batch)).numpy()
+        return self.normalizer.unnormalize_actions(self(batch)).cpu().numpy()
 
     @torch.no_grad()
     def evaluate(self, batch: dict) -> dict:
