@@ -138,11 +138,12 @@ def _episodes_in_workers(policy, workers: EvalWorkers, task_index: int, seeds: l
         for w, index, seed in starting:
             running[w] = Episode(index, seed, workers.receive(w), history, cameras, record_video, device)
         order = sorted(running)
-        batches = [to_device(running[w].window.batch(task_index), device) for w in order]
+        batches = [running[w].window.batch(task_index) for w in order]
         if samples_actions(policy):
-            chunks = [policy.act(b, generator=running[w].generator)[0] for w, b in zip(order, batches)]
+            chunks = [policy.act(to_device(b, device), generator=running[w].generator)[0]
+                      for w, b in zip(order, batches)]
         else:
-            chunks = list(policy.act(_batch_of(batches)))
+            chunks = list(policy.act(to_device(_batch_of(batches), device)))
         for w, chunk in zip(order, chunks):
             workers.send_chunk(w, chunk[:execute_steps], history, cameras[0], record_video)
         for w in order:
