@@ -102,17 +102,19 @@ def _to_collect(columns: list[Column], args: argparse.Namespace) -> list[Column]
 
 def check_cell_options(cells: list[Cell]) -> None:
     """Each cell's `arpctl train` options as the config they make, validated before any demo or cell runs."""
-    from arpctl.config import FLAGS, RunConfig, apply_override
+    from arpctl.config import FLAGS, RunConfig, apply_override, apply_preset
 
     for args in dict.fromkeys(tuple(cell.train_args) for cell in cells):
-        flags, sets, i = [], [], 0
+        flags, sets, preset, i = [], [], None, 0
         while i < len(args):
             name, has_value, value = args[i].partition("=")
             dest = name[2:].replace("-", "_")
-            if name == "--set" or dest in FLAGS:
+            if name in ("--set", "--preset") or dest in FLAGS:
                 value = value if has_value else args[i + 1]
                 i += 1 if has_value else 2
-                if name == "--set":
+                if name == "--preset":
+                    preset = value
+                elif name == "--set":
                     sets.append(value)
                 else:
                     section, key = FLAGS[dest]
@@ -121,7 +123,9 @@ def check_cell_options(cells: list[Cell]) -> None:
             else:
                 i += 1  # a switch such as --no-progress
         cfg = RunConfig()
-        for assignment in flags + sets:  # as `arpctl train` applies them: flags, then --set
+        if preset:
+            apply_preset(cfg, preset)
+        for assignment in flags + sets:  # as `arpctl train` applies them: preset, flags, then --set
             apply_override(cfg, assignment)
         cfg.validate()
 
