@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, set=[],
         episodes=args.episodes, image_size=args.image_size, offline=False, jobs=args.jobs, plan=False,
         prepare=False, format=args.format, plot=True, force=args.force, no_progress=args.no_progress,
-        baseline=args.baseline)
+        baseline=args.baseline, preset=None, emit=None, device=None, eval_workers=None)
     code = ablate_from_args(ablate_args)
     if args.format == "markdown":  # the other formats carry the intervals themselves
         print_differences(out)
