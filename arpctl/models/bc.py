@@ -49,6 +49,7 @@ class BCPolicy(nn.Module):
         return out.float().view(-1, self.horizon, self.action_dim)
 
     def loss(self, batch: dict, refine_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+        """L1 on the chunk; `refine_weight` (ARP's lambda(n)) is accepted for the shared loop and unused."""
         actions = self.normalizer.actions(batch["actions"])
         l1 = masked_l1(self(batch), actions, batch["action_is_pad"])
         return l1, {"action_l1": l1.item()}
