@@ -152,13 +152,20 @@ class VisionConfig:
     shift_pixels: int = 4             # random-shift augmentation (QueST/DrQ: 4 px at 128)
     color_jitter: float = 0.1
     shared_cameras: bool = True       # one CNN for every camera
+    activation: str = "relu"          # relu | silu | mish (the CNN's; runs before 0.2 used mish)
 
     SECTION: ClassVar[str] = "vision"
     RANGES: ClassVar[dict] = {"channels": POSITIVE, "visual_dim": POSITIVE, "state_dim_hidden": POSITIVE,
-                              "shift_pixels": NON_NEGATIVE, "color_jitter": Range(0.0)}
+                              "shift_pixels": NON_NEGATIVE, "color_jitter": Range(0.0),
+                              "activation": Choice(("relu", "silu", "mish"))}
 
     def validate(self) -> None:
         check_section(self)
+
+    @staticmethod
+    def upgrade(data: dict) -> dict:
+        """A config written before `activation` existed had a Mish CNN: it must load as one."""
+        return data if "activation" in data else {**data, "activation": "mish"}
 
 
 @dataclass
@@ -210,6 +217,9 @@ class HeadConfig:
     # the base chunk the head learns to refine: decoded from the teacher-forced argmax tokens, from
     # greedily generated tokens (the base it refines at inference), or half of each per batch
     base: str = "teacher"             # teacher | generated | mixed
+    # the fraction of those base tokens replaced by a neighbouring code (Quantizer.near_miss), so the
+    # head also learns to correct the near-miss tokens the prior predicts on unseen observations
+    token_noise: float = 0.0
 
     SECTION: ClassVar[str] = "head"
     RANGES: ClassVar[dict] = {
@@ -217,6 +227,7 @@ class HeadConfig:
         "irh_steps": POSITIVE, "rho_fix": FRACTION, "sigma": ABOVE_ZERO, "step_weights": Choice(("uniform", "mip")),
         "ddpm_train_steps": POSITIVE, "ddpm_infer_steps": POSITIVE, "flow_steps": POSITIVE,
         "lambda_k": Range(0.0), "lambda_t0": Range(), "base": Choice(("teacher", "generated", "mixed")),
+        "token_noise": FRACTION,
     }
 
     def validate(self) -> None:
@@ -382,6 +393,7 @@ FLAGS = {
     "head": ("head", "name"), "irh_steps": ("head", "irh_steps"), "rho_fix": ("head", "rho_fix"),
     "ddpm_steps": ("head", "ddpm_infer_steps"), "flow_steps": ("head", "flow_steps"),
     "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"), "head_base": ("head", "base"),
+    "token_noise": ("head", "token_noise"),
     "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),

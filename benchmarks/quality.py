@@ -3,7 +3,9 @@
 For each task: 10 scripted demos; ARP (FSQ + alignment + 2-step IRH) and `--policy bc` (the same
 observation encoder, a chunk regressed directly) train on this CPU with the same Stage II budget and
 are evaluated on the same fresh object positions: 20 episodes every few policy epochs, score = mean of
-the top-5 success rates over training (the paper's Meta-World protocol). Goals: ARP beats BC on every
+the top-5 success rates over training (the paper's Meta-World protocol). Each run is also scored
+offline on held-out demos (fresh positions, the same expert): the action error of its chunks and,
+for ARP, its token accuracy, a generalisation signal with far less noise than 20 episodes. Goals: ARP beats BC on every
 task, by 10 points on average; the paper's Easy (91.5%) and Hard (65.8%) group averages.
 
   python benchmarks/quality.py --quick        # one seed, the five dev tasks
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import io
 import json
 import statistics
 import sys
@@ -39,13 +42,33 @@ def arpctl(argv: list[str]) -> int:
         return _arpctl_main(argv)
 
 
+# held-out demos start far from the training demos' seeds (0, 1, ...) and from evaluation's (100,000+)
+HELDOUT_SEED = 50_000
+
+
+def collect(data: Path, task: str, episodes: int, seed: int, args) -> None:
+    if (data / "meta" / "info.json").is_file():
+        return
+    code = arpctl(["collect", "metaworld", "--task", task, "--episodes", str(episodes), "--out", str(data),
+                   "--image-size", str(args.image_size), "--seed", str(seed), "--no-progress"])
+    if code:
+        raise SystemExit(f"collect {task} failed ({code})")
+
+
+def heldout_scores(run: Path, data: Path) -> dict:
+    """`arpctl eval RUN --dataset D --all-episodes`: chunk L1 before/after refinement, token accuracy."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = _arpctl_main(["eval", str(run), "--dataset", str(data), "--all-episodes", "--no-progress"])
+    if code:
+        raise SystemExit(f"offline eval of {run} failed ({code})")
+    doc = json.loads(out.getvalue())
+    return {key: round(doc[key], 4) for key in ("base_l1", "refined_l1", "executed_l1", "token_acc") if key in doc}
+
+
 def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
     data = work / f"data-{task}-{args.image_size}"
-    if not (data / "meta" / "info.json").is_file():
-        code = arpctl(["collect", "metaworld", "--task", task, "--episodes", str(args.demos), "--out", str(data),
-                       "--image-size", str(args.image_size), "--no-progress"])
-        if code:
-            raise SystemExit(f"collect {task} failed ({code})")
+    collect(data, task, args.demos, 0, args)
     run = work / f"run-{policy}-{task}-seed{seed}"
     start = time.monotonic()
     code = arpctl(["train", str(data), "--out", str(run), "--force", "--policy", policy,
@@ -58,8 +81,13 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
     evals = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     rates = [e["success_rate"] for e in evals]
     seconds = time.monotonic() - start
+    heldout = {}
+    if args.heldout_demos:
+        data = work / f"heldout-{task}-{args.image_size}"
+        collect(data, task, args.heldout_demos, HELDOUT_SEED, args)
+        heldout = heldout_scores(run, data)
     return {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
-            "profile_s": profile(run, seconds),
+            "profile_s": profile(run, seconds), "heldout": heldout,
             "score_top5": statistics.mean(sorted(rates, reverse=True)[:5]), "last": rates[-1],
             "curve": rates, "run": str(run)}
 
@@ -81,7 +109,11 @@ def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
         per_task = {t: statistics.mean(c["score_top5"] for c in mine if c["task"] == t) for t in tasks}
         groups = {g: statistics.mean(v for t, v in per_task.items() if GROUP.get(t) == g)
                   for g in PAPER if any(GROUP.get(t) == g for t in per_task)}
+        # the error of the actions acted on: comparable across chunk lengths (ARP 32, BC 8)
+        heldout = {t: statistics.mean(c["heldout"]["executed_l1"] for c in mine if c["task"] == t)
+                   for t in tasks if all(c["heldout"] for c in mine if c["task"] == t)}
         out[policy] = {"per_task_score_top5": per_task, "average": statistics.mean(per_task.values()),
+                       "per_task_heldout_executed_l1": heldout,
                        "groups": groups,
                        "meets_paper": {g: v >= PAPER[g] for g, v in groups.items()}}
     if "arp" in out and "bc" in out:
@@ -101,6 +133,7 @@ def main() -> None:
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--policies", nargs="+", default=["arp", "bc"], choices=["arp", "bc"])
     p.add_argument("--demos", type=int, default=10)
+    p.add_argument("--heldout-demos", type=int, default=10, help="demos for the offline score (0: none) [10]")
     p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
     p.add_argument("--tokenizer-epochs", type=int, default=100)
     p.add_argument("--policy-epochs", type=int, default=100)

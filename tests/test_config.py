@@ -82,3 +82,12 @@ def test_presets_set_named_sizes_and_record_their_name():
     assert PRESETS["paper"] == PRESETS["quest"]  # the paper gives no sizes: QueST's (see config.py)
     with pytest.raises(UsageError, match="--preset"):
         apply_preset(RunConfig(), "huge")
+
+
+def test_configs_written_before_the_vision_activation_load_as_mish():
+    # a run trained with the old Mish CNN must rebuild that CNN, not the new ReLU default
+    doc = to_dict(RunConfig())
+    del doc["vision"]["activation"]
+    assert from_dict(RunConfig, doc).vision.activation == "mish"
+    assert RunConfig().vision.activation == "relu"
+    assert from_dict(RunConfig, to_dict(RunConfig())).vision.activation == "relu"

@@ -129,3 +129,29 @@ def test_wrong_latent_dim_is_a_clear_error():
         q(torch.randn(2, 8, 5))
     with pytest.raises(UsageError, match="quantizer"):
         build_quantizer(TokenizerConfig(quantizer="rvq"))
+
+
+@pytest.mark.parametrize("name", sorted(QUANTIZERS))
+def test_a_near_miss_is_another_valid_code_close_to_the_original(name):
+    q = make(name)
+    indices = torch.arange(q.codebook_size).repeat(4)     # every code, its edges included
+    near = q.near_miss(indices)
+    assert near.shape == indices.shape and near.dtype == torch.int64
+    assert int(near.min()) >= 0 and int(near.max()) < q.codebook_size
+    assert bool((near != indices).all())
+    codes, moved = q.decode_indices(indices), q.decode_indices(near)
+    if name == "fsq":     # one dimension, one level
+        steps = (moved - codes) * q.half_width
+        assert bool(((steps.abs() > 1e-6).sum(-1) == 1).all()) and steps.abs().max() == pytest.approx(1.0)
+    elif name == "lfq":   # one bit
+        assert bool(((moved != codes).sum(-1) == 1).all())
+    else:                 # among the nearest codes: closer than a random other code, on average
+        others = q.decode_indices(torch.randint(0, q.codebook_size, indices.shape))
+        assert (moved - codes).norm(dim=-1).mean() < (others - codes).norm(dim=-1).mean()
+
+
+def test_fsq_near_misses_reach_both_neighbours():
+    q = FSQ((8, 5, 5, 5))
+    torch.manual_seed(0)
+    middle = torch.full((2000,), 2 + 2 * 8 + 2 * 40 + 2 * 200)   # digits (2, 2, 2, 2)
+    assert set((q.near_miss(middle) - middle).tolist()) == {-200, -40, -8, -1, 1, 8, 40, 200}

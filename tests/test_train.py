@@ -220,6 +220,28 @@ def test_head_base_generated_refines_what_inference_decodes(demos, tmp_path):
     assert torch.equal(policy._base_tokens(context, teacher), teacher)
 
 
+def test_token_noise_replaces_that_fraction_of_the_heads_base_tokens_with_near_misses(demos, tmp_path):
+    from arpctl.train.run_folder import load_policy, read_run_config
+
+    run = tmp_path / "arp"
+    assert train(demos, run, "--tokenizer-epochs", "1", "--policy-epochs", "1", "--steps-per-epoch", "1",
+                 "--token-noise", "0.3") == 0
+    cfg, meta, _ = read_run_config(run)
+    assert cfg.head.token_noise == 0.3
+    policy = load_policy(run, cfg, meta)
+    tokens = torch.randint(0, policy.tokenizer.codebook_size, (400, policy.tokenizer.num_tokens))
+    torch.manual_seed(0)
+    noisy = policy._noisy(tokens)
+    changed = noisy != tokens
+    assert 0.25 < changed.float().mean() < 0.35
+    # every changed token is one level away in one FSQ dimension
+    q = policy.tokenizer.quantizer
+    step = (q.decode_indices(noisy) - q.decode_indices(tokens)) * q.half_width
+    assert bool(((step.abs() > 1e-6).sum(-1) == changed.long()).all())
+    policy.cfg.head.token_noise = 0.0
+    assert torch.equal(policy._noisy(tokens), tokens)
+
+
 def test_a_collapsed_codebook_is_reported(demos, tmp_path, caplog):
     import logging
 
@@ -230,6 +252,23 @@ def test_a_collapsed_codebook_is_reported(demos, tmp_path, caplog):
     last = metrics(tmp_path / "run", "tokenizer")[-1]
     assert last["val/quant_perplexity"] < 1.5
     assert "codebook collapsed" in caplog.text
+
+
+@pytest.mark.parametrize("epoch, epochs, perplexity, warned", [
+    (1, 2, 1.0, True),      # a 2-epoch Stage I is checked after its last epoch
+    (0, 2, 1.0, False),     # ... not before
+    (4, 100, 1.0, True),    # a long one after the 5th
+    (9, 100, 1.0, False),   # once
+    (4, 100, 30.0, False),  # a healthy codebook is not reported
+])
+def test_the_collapse_check_runs_once_even_in_a_short_stage_one(caplog, epoch, epochs, perplexity, warned):
+    import logging
+
+    from arpctl.train.loop import warn_if_collapsed
+
+    with caplog.at_level(logging.WARNING, logger="arpctl"):
+        warn_if_collapsed(epoch, {"quant_perplexity": perplexity}, 1e-3, epochs)
+    assert ("codebook collapsed" in caplog.text) == warned
 
 
 def test_preset_is_written_into_the_config_and_flags_override_it(demos, tmp_path, capsys):
@@ -258,3 +297,17 @@ def test_cuda_asked_for_without_one_is_a_one_line_error(demos, tmp_path, capsys)
     assert main(["eval", str(tmp_path / "missing"), "--device", "cuda"]) == 1
     assert "CUDA is not available" in capsys.readouterr().err
     assert train(demos, tmp_path / "run", "--device", "tpu") == 2
+
+
+def test_executed_l1_scores_only_the_actions_acted_on():
+    from arpctl.models.policy import executed_l1, masked_l1
+
+    target = torch.zeros(2, 8, 4)
+    pred = target.clone()
+    pred[:, 4:] = 1.0                      # wrong only after the first 4 actions
+    pred[1, 2, 0] = 0.4                    # and by 0.4 in one executed action of one chunk
+    is_pad = torch.zeros(2, 8, dtype=torch.bool)
+    assert executed_l1(pred, target, is_pad, 4) == pytest.approx(0.4 / (2 * 4 * 4))
+    assert masked_l1(pred, target, is_pad).item() > 0.4
+    is_pad[1, 2] = True                    # padding is not scored
+    assert executed_l1(pred, target, is_pad, 4) == 0.0

@@ -135,3 +135,12 @@ def test_observation_input_errors_name_the_camera_or_field():
         enc({"front": images(2, 1, 32, 32)}, torch.randn(2, 2, 5))
     with pytest.raises(UsageError, match=r"states: expected \(2, 2, 5\)"):
         enc({"front": images(2, 2, 32, 32)}, torch.randn(2, 2, 4))
+
+
+@pytest.mark.parametrize("activation, module", [("relu", torch.nn.ReLU), ("silu", torch.nn.SiLU),
+                                                ("mish", torch.nn.Mish)])
+def test_the_cnn_uses_the_configured_activation(activation, module):
+    cfg = VisionConfig(channels=(8, 16), visual_dim=24, state_dim_hidden=16, activation=activation)
+    enc = VisionEncoder(cfg, (32, 32))
+    kinds = {type(m) for m in enc.stages.modules()} & {torch.nn.ReLU, torch.nn.SiLU, torch.nn.Mish}
+    assert kinds == {module}

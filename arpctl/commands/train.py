@@ -75,6 +75,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--head-base", choices=["teacher", "generated", "mixed"],
                     help="the base chunk the head trains on: from teacher-forced argmax tokens, from generated "
                          "tokens (as at inference), or half of each [teacher]")
+    s2.add_argument("--token-noise", type=float,
+                    help="fraction of the head's base tokens replaced by a neighbouring code in training, so it "
+                         "learns to correct the prior's near misses [0]")
     s2.add_argument("--ddpm-steps", type=int, help="DDPM inference steps [100]")
     s2.add_argument("--flow-steps", type=int, help="flow-matching Euler steps [10]")
     s2.add_argument("--lambda-k", type=float, help="slope k of lambda(n) = 1/(1+exp(-k(n-t0))) [1.0]")

@@ -15,7 +15,7 @@ import torch.nn as nn
 from arpctl.config import RunConfig
 from arpctl.data.meta import DatasetMeta
 from arpctl.models.layers import Block
-from arpctl.models.policy import Normalizer, masked_l1, observation_encoder
+from arpctl.models.policy import Normalizer, executed_l1, masked_l1, observation_encoder
 
 
 class BCPolicy(nn.Module):
@@ -65,4 +65,6 @@ class BCPolicy(nn.Module):
     @torch.no_grad()
     def evaluate(self, batch: dict) -> dict:
         actions = self.normalizer.actions(batch["actions"])
-        return {"refined_l1": masked_l1(self(batch), actions, batch["action_is_pad"]).item()}
+        pred, is_pad = self(batch), batch["action_is_pad"]
+        return {"refined_l1": masked_l1(pred, actions, is_pad).item(),
+                "executed_l1": executed_l1(pred, actions, is_pad, self.cfg.train.execute_steps)}

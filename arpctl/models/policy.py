@@ -71,6 +71,12 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) ->
     return ((pred - target).abs() * weight).sum() / (count * pred.shape[-1]).clamp_min(1.0)
 
 
+def executed_l1(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, steps: int) -> float:
+    """L1 over the first `steps` actions of each chunk, the ones acted on before re-planning: it
+    compares policies whose chunks differ in length."""
+    return masked_l1(pred[:, :steps], target[:, :steps], is_pad[:, :steps]).item()
+
+
 class SkillModel(nn.Module):
     """Stage I: the tokenizer, plus the observation encoder when alignment or obs-cond needs it."""
 
@@ -196,7 +202,7 @@ class ARPPolicy(nn.Module):
             # a_base is decoded from the prior's own predictions: teacher-forced argmax, or the
             # greedy generation inference refines (cfg.head.base)
             predicted = logits.argmax(-1)
-            base = self._decode(self._base_tokens(context, predicted), batch)
+            base = self._decode(self._noisy(self._base_tokens(context, predicted)), batch)
         residual = actions - base
         refine, head_logs = self.head.loss(cond.float(), base, residual)
         loss = ce + refine_weight * refine
@@ -217,6 +223,14 @@ class ARPPolicy(nn.Module):
             return generated
         pick = torch.rand(generated.shape[0], 1, device=generated.device) < 0.5
         return torch.where(pick, generated, teacher_forced)
+
+    def _noisy(self, tokens: torch.Tensor) -> torch.Tensor:
+        """cfg.head.token_noise of the tokens replaced by a neighbouring code (training only)."""
+        rate = self.cfg.head.token_noise
+        if rate <= 0:
+            return tokens
+        hit = torch.rand(tokens.shape, device=tokens.device) < rate
+        return torch.where(hit, self.tokenizer.quantizer.near_miss(tokens), tokens)
 
     @torch.inference_mode()
     def predict(self, batch: dict, generator: torch.Generator | None = None, greedy: bool = False) -> dict:
@@ -245,4 +259,5 @@ class ARPPolicy(nn.Module):
         is_pad = batch["action_is_pad"]
         return {"token_acc": (pred["tokens"] == target).float().mean().item(),
                 "base_l1": masked_l1(pred["base"], actions, is_pad).item(),
-                "refined_l1": masked_l1(pred["refined"], actions, is_pad).item()}
+                "refined_l1": masked_l1(pred["refined"], actions, is_pad).item(),
+                "executed_l1": executed_l1(pred["refined"], actions, is_pad, self.cfg.train.execute_steps)}

@@ -77,13 +77,19 @@ def group_norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(groups, channels)
 
 
-class ConvStage(nn.Module):
-    """Stride-2 conv, then a residual 3x3 conv at the new resolution (GroupNorm + Mish each)."""
+# Mish was the first default; on this CPU it made a training step of the default CNN 1.8x slower
+# than ReLU (178 vs 100 ms, batch 64 at 64 px, 1 thread)
+ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "mish": nn.Mish}
 
-    def __init__(self, in_ch: int, out_ch: int):
+
+class ConvStage(nn.Module):
+    """Stride-2 conv, then a residual 3x3 conv at the new resolution (GroupNorm + activation each)."""
+
+    def __init__(self, in_ch: int, out_ch: int, activation: str = "relu"):
         super().__init__()
-        self.down = nn.Sequential(nn.Conv2d(in_ch, out_ch, 3, stride=2, padding=1), group_norm(out_ch), nn.Mish())
-        self.res = nn.Sequential(nn.Conv2d(out_ch, out_ch, 3, padding=1), group_norm(out_ch), nn.Mish())
+        act = ACTIVATIONS[activation]
+        self.down = nn.Sequential(nn.Conv2d(in_ch, out_ch, 3, stride=2, padding=1), group_norm(out_ch), act())
+        self.res = nn.Sequential(nn.Conv2d(out_ch, out_ch, 3, padding=1), group_norm(out_ch), act())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.down(x)
@@ -120,7 +126,7 @@ class VisionEncoder(nn.Module):
         self.visual_dim = cfg.visual_dim
         self.augment = ImageAugmentation(self.image_size, cfg.shift_pixels, cfg.color_jitter)
         chans = (3,) + tuple(cfg.channels)
-        self.stages = nn.Sequential(*[ConvStage(a, b) for a, b in zip(chans[:-1], chans[1:])])
+        self.stages = nn.Sequential(*[ConvStage(a, b, cfg.activation) for a, b in zip(chans[:-1], chans[1:])])
         self.keypoints = SpatialSoftmax()
         # keypoints (where) + global average (what) of the last feature map
         self.out = nn.Linear(3 * chans[-1], cfg.visual_dim)

@@ -35,6 +35,11 @@ class Quantizer(nn.Module):
         """(B, N) int64 -> codes (B, N, dim), the same values forward() returns for those indices."""
         raise NotImplementedError
 
+    def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
+        """Each index replaced by a random neighbouring code: the kind of mistake a prior makes on an
+        unseen observation (measured with FSQ: 79% of its wrong tokens were one level off)."""
+        raise NotImplementedError
+
     def _check_latent(self, latent: torch.Tensor) -> torch.Tensor:
         if latent.ndim != 3 or latent.shape[-1] != self.dim:
             raise UsageError(f"{type(self).__name__}: expected a latent of shape (B, N, {self.dim}), "

@@ -55,3 +55,14 @@ class FSQ(Quantizer):
     def decode_indices(self, indices: torch.Tensor) -> torch.Tensor:
         digits = (indices.long()[..., None] // self.basis) % self.levels.long()
         return (digits.float() - self.half_width) / self.half_width
+
+    def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
+        """One random dimension moved one level up or down (down at the top level, up at the bottom)."""
+        levels = self.levels.long()
+        digits = (indices.long()[..., None] // self.basis) % levels
+        dim = torch.randint(0, self.dim, indices.shape, device=indices.device)
+        step = torch.randint(0, 2, indices.shape, device=indices.device) * 2 - 1
+        digit = digits.gather(-1, dim[..., None]).squeeze(-1)
+        top = levels[dim] - 1
+        step = torch.where(digit + step > top, -1, torch.where(digit + step < 0, 1, step))
+        return indices.long() + step * self.basis[dim]

@@ -52,3 +52,8 @@ class LFQ(Quantizer):
     def decode_indices(self, indices: torch.Tensor) -> torch.Tensor:
         bits = (indices.long()[..., None] // self.bit_values) % 2
         return bits.float() * 2 - 1
+
+    def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
+        """One random bit flipped."""
+        bit = self.bit_values[torch.randint(0, self.dim, indices.shape, device=indices.device)]
+        return indices.long() ^ bit

@@ -74,6 +74,18 @@ class VQ(Quantizer):
     def decode_indices(self, indices: torch.Tensor) -> torch.Tensor:
         return self.codebook[indices.long()]
 
+    NEIGHBOURS = 4
+
+    @torch.no_grad()
+    def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
+        """One of the code's NEIGHBOURS nearest other codes (Euclidean), at random."""
+        distances = squared_distances(self.codebook, self.codebook)
+        distances.fill_diagonal_(float("inf"))
+        k = min(self.NEIGHBOURS, self.codebook_size - 1)
+        nearest = distances.topk(k, dim=1, largest=False).indices          # (codebook_size, k)
+        pick = torch.randint(0, k, indices.shape, device=indices.device)
+        return nearest[indices.long(), pick]
+
     @torch.no_grad()
     def _initialise(self, flat: torch.Tensor) -> None:
         self.codebook.copy_(kmeans_plus_plus(flat, self.codebook_size))

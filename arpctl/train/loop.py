@@ -272,7 +272,7 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
         ids = split.val if len(split.val) else split.train[np.linspace(0, len(split.train) - 1,
                                                                        min(256, len(split.train))).astype(int)]
         logs = evaluate_in_batches(model.evaluate, ds, ids, 256, trainer.device)
-        warn_if_collapsed(epoch, logs, cfg.train.lr)
+        warn_if_collapsed(epoch, logs, cfg.train.lr, cfg.train.tokenizer_epochs)
         return logs
 
     trainer.run(lambda batch, epoch: model.loss(batch), validate)
@@ -282,10 +282,13 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
 COLLAPSE_PERPLEXITY = 1.5   # fewer than ~1.5 codes in use: the tokens say nothing about the chunk
 
 
-def warn_if_collapsed(epoch: int, logs: dict, lr: float) -> None:
+def warn_if_collapsed(epoch: int, logs: dict, lr: float, epochs: int) -> None:
     """Say so once when the codebook has collapsed (a saturated FSQ tanh, dead VQ codes): ARP then
-    degenerates into its refinement head alone, which no success rate would reveal."""
-    if epoch == 4 and logs.get("quant_perplexity", COLLAPSE_PERPLEXITY) < COLLAPSE_PERPLEXITY:
+    degenerates into its refinement head alone, which no success rate would reveal.
+
+    Checked after the 5th epoch (the collapse seen here was complete by then), or after the last
+    epoch of a shorter Stage I."""
+    if epoch == min(4, epochs - 1) and logs.get("quant_perplexity", COLLAPSE_PERPLEXITY) < COLLAPSE_PERPLEXITY:
         log.warning("tokenizer: the codebook collapsed (perplexity %.2f after %d epochs): every chunk gets the "
                     "same tokens; try a lower --lr than %g", logs["quant_perplexity"], epoch + 1, lr)
 
