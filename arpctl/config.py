@@ -152,7 +152,10 @@ class VisionConfig:
     shift_pixels: int = 4             # random-shift augmentation (QueST/DrQ: 4 px at 128)
     color_jitter: float = 0.1
     shared_cameras: bool = True       # one CNN for every camera
-    activation: str = "relu"          # relu | silu | mish (the CNN's; runs before 0.2 used mish)
+    # relu/silu make a CNN training step ~1.6x faster than mish here (benchmarks/vision_speed.py), but
+    # ARP with a relu CNN scored 0% at its first three evaluations on button-press-topdown-v3 where
+    # mish scored 65-75% (same data and Stage II code): mish stays until another one is shown as good
+    activation: str = "mish"          # mish | relu | silu
 
     SECTION: ClassVar[str] = "vision"
     RANGES: ClassVar[dict] = {"channels": POSITIVE, "visual_dim": POSITIVE, "state_dim_hidden": POSITIVE,
@@ -164,7 +167,7 @@ class VisionConfig:
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """A config written before `activation` existed had a Mish CNN: it must load as one."""
+        """A config written before `activation` existed had a Mish CNN: it loads as one whatever the default."""
         return data if "activation" in data else {**data, "activation": "mish"}
 
 

@@ -5,8 +5,9 @@ observation encoder, a chunk regressed directly) train on this CPU with the same
 are evaluated on the same fresh object positions: 20 episodes every few policy epochs, score = mean of
 the top-5 success rates over training (the paper's Meta-World protocol). Each run is also scored
 offline on held-out demos (fresh positions, the same expert): the action error of its chunks and,
-for ARP, its token accuracy, a generalisation signal with far less noise than 20 episodes. Goals: ARP beats BC on every
-task, by 10 points on average; the paper's Easy (91.5%) and Hard (65.8%) group averages.
+for ARP, its token accuracy, a generalisation signal with far less noise than 20 episodes.
+Goals: ARP beats BC on every task, by 10 points on average; the paper's Easy (91.5%) and Hard
+(65.8%) group averages.
 
   python benchmarks/quality.py --quick        # one seed, the five dev tasks
   python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 --policies arp
@@ -109,7 +110,7 @@ def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
         per_task = {t: statistics.mean(c["score_top5"] for c in mine if c["task"] == t) for t in tasks}
         groups = {g: statistics.mean(v for t, v in per_task.items() if GROUP.get(t) == g)
                   for g in PAPER if any(GROUP.get(t) == g for t in per_task)}
-        # the error of the actions acted on: comparable across chunk lengths (ARP 32, BC 8)
+        # the error of the actions acted on: comparable across policies whose chunks differ in length
         heldout = {t: statistics.mean(c["heldout"]["executed_l1"] for c in mine if c["task"] == t)
                    for t in tasks if all(c["heldout"] for c in mine if c["task"] == t)}
         out[policy] = {"per_task_score_top5": per_task, "average": statistics.mean(per_task.values()),

@@ -85,9 +85,10 @@ def test_presets_set_named_sizes_and_record_their_name():
 
 
 def test_configs_written_before_the_vision_activation_load_as_mish():
-    # a run trained with the old Mish CNN must rebuild that CNN, not the new ReLU default
+    # a run trained with the Mish CNN must rebuild that CNN, whatever the default becomes
     doc = to_dict(RunConfig())
     del doc["vision"]["activation"]
     assert from_dict(RunConfig, doc).vision.activation == "mish"
-    assert RunConfig().vision.activation == "relu"
-    assert from_dict(RunConfig, to_dict(RunConfig())).vision.activation == "relu"
+    cfg = RunConfig()
+    cfg.vision.activation = "relu"
+    assert from_dict(RunConfig, to_dict(cfg)).vision.activation == "relu"

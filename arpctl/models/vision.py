@@ -77,15 +77,15 @@ def group_norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(groups, channels)
 
 
-# Mish was the first default; on this CPU it made a training step of the default CNN 1.8x slower
-# than ReLU (178 vs 100 ms, batch 64 at 64 px, 1 thread)
-ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "mish": nn.Mish}
+# Mish is the default (VisionConfig.activation says why); on this CPU a training step of the default
+# CNN takes 178 ms with it against 100 ms with ReLU (batch 64 at 64 px, 1 thread)
+ACTIVATIONS = {"mish": nn.Mish, "relu": nn.ReLU, "silu": nn.SiLU}
 
 
 class ConvStage(nn.Module):
     """Stride-2 conv, then a residual 3x3 conv at the new resolution (GroupNorm + activation each)."""
 
-    def __init__(self, in_ch: int, out_ch: int, activation: str = "relu"):
+    def __init__(self, in_ch: int, out_ch: int, activation: str = "mish"):
         super().__init__()
         act = ACTIVATIONS[activation]
         self.down = nn.Sequential(nn.Conv2d(in_ch, out_ch, 3, stride=2, padding=1), group_norm(out_ch), act())
