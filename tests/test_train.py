@@ -311,3 +311,15 @@ def test_executed_l1_scores_only_the_actions_acted_on():
     assert masked_l1(pred, target, is_pad).item() > 0.4
     is_pad[1, 2] = True                    # padding is not scored
     assert executed_l1(pred, target, is_pad, 4) == 0.0
+
+
+def test_offline_metrics_weigh_each_batch_by_its_size():
+    from arpctl.train.loop import evaluate_in_batches
+
+    class Samples:
+        def batch(self, ids):
+            return {"images": {}, "value": np.asarray(ids, dtype=np.float32)}
+
+    ids = np.arange(5)   # batches of 4 and 1: the per-sample mean is 2, the mean of batch means 2.75
+    logs = evaluate_in_batches(lambda b: {"value": b["value"].mean().item()}, Samples(), ids, 4)
+    assert logs["value"] == pytest.approx(2.0)

@@ -84,17 +84,23 @@ def truncate_metrics(run_dir: Path, stage: str, from_epoch: int) -> None:
     atomic_write_bytes(path, ("\n".join(keep) + "\n" if keep else "").encode())
 
 
-def _mean_logs(logs: list[dict]) -> dict:
+def _mean_logs(logs: list[dict], weights: list[int] | None = None) -> dict:
     keys = {k for entry in logs for k in entry}
-    return {k: float(np.mean([entry[k] for entry in logs if k in entry])) for k in sorted(keys)}
+    weights = weights or [1] * len(logs)
+    return {k: float(np.average([entry[k] for entry in logs if k in entry],
+                                weights=[w for entry, w in zip(logs, weights) if k in entry]))
+            for k in sorted(keys)}
 
 
 def evaluate_in_batches(fn: Callable[[dict], dict], ds, sample_ids: np.ndarray, batch_size: int,
                         device: torch.device | None = None) -> dict:
+    """The mean of `fn`'s metrics over samples: each batch weighs by its size (an unweighted mean of
+    batch means let a last batch of 12 samples count as much as one of 256)."""
     device = device or torch.device("cpu")
-    logs = [fn(to_device(to_tensors(ds.batch(sample_ids[i:i + batch_size])), device))
-            for i in range(0, len(sample_ids), batch_size)]
-    return _mean_logs(logs) if logs else {}
+    starts = range(0, len(sample_ids), batch_size)
+    logs = [fn(to_device(to_tensors(ds.batch(sample_ids[i:i + batch_size])), device)) for i in starts]
+    sizes = [len(sample_ids[i:i + batch_size]) for i in starts]
+    return _mean_logs(logs, sizes) if logs else {}
 
 
 class StageTrainer:
