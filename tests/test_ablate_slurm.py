@@ -97,3 +97,14 @@ def test_ablate_on_cuda_without_one_fails_before_any_cell(tmp_path, capsys):
     assert main(["ablate", "core", "--task", "reach-v3", "--out", str(tmp_path / "abl"), "--device", "cuda"]) == 1
     assert "CUDA is not available" in capsys.readouterr().err
     assert not (tmp_path / "abl").exists()
+
+
+def test_emit_force_never_replaces_a_folder_arpctl_did_not_write(tmp_path, capsys):
+    precious = tmp_path / "thesis"
+    precious.mkdir()
+    (precious / "thesis.tex").write_text("years of work")
+    args = ["ablate", "core", "--task", "reach-v3", "--out", str(tmp_path / "abl"),
+            "--emit", "slurm", str(precious), "--force"]
+    assert main(args) == 2
+    assert "submit.sh" in capsys.readouterr().err
+    assert (precious / "thesis.tex").read_text() == "years of work"

@@ -4,6 +4,7 @@ are one line, exit 1, with nothing left behind."""
 
 import contextlib
 import json
+import logging
 import os
 import subprocess
 from pathlib import Path
@@ -139,6 +140,7 @@ def test_leftovers_of_a_killed_write_are_removed_and_a_live_one_is_kept(tmp_path
     (dead / "new" / "meta" / "info.json").write_text("{}")  # half a dataset
     live = tmp_path / ".ds.tmp-live5678"
     live.mkdir()
+    caplog.set_level(logging.INFO, logger="arpctl")  # not left to whichever test ran main() before
     fd = try_lock(live)  # another process, still writing
     try:
         write_plain_dataset(out)

@@ -13,6 +13,7 @@ import shlex
 from pathlib import Path
 
 from arpctl.ablate.cells import Cell, cell_finished, cell_script, wave_of
+from arpctl.util.errors import UsageError
 from arpctl.util.fsutil import atomic_dir
 
 SUBMIT = "submit.sh"
@@ -68,6 +69,10 @@ def emit_slurm(cells: list[Cell], out: Path, name: str, prepare: list[str] | Non
     for cell in todo:
         by_wave.setdefault(wave_of(cell), []).append((cell.id, cell_script(cell, "$ARPCTL", list(runtime))))
     out = Path(out).resolve()
+    if force and out.exists() and not (out / SUBMIT).is_file():
+        # --force replaces only scripts arpctl emitted, never a folder of someone else's files
+        raise UsageError(f"--emit slurm {out}: exists and holds no {SUBMIT} written by arpctl; "
+                         f"choose another folder (--force replaces only emitted scripts)")
     with atomic_dir(out, force=force) as tmp:
         for wave, tasks in sorted(by_wave.items()):
             path = tmp / f"wave-{wave}.sbatch"
