@@ -155,3 +155,18 @@ def test_fsq_near_misses_reach_both_neighbours():
     torch.manual_seed(0)
     middle = torch.full((2000,), 2 + 2 * 8 + 2 * 40 + 2 * 200)   # digits (2, 2, 2, 2)
     assert set((q.near_miss(middle) - middle).tolist()) == {-200, -40, -8, -1, 1, 8, 40, 200}
+
+
+def test_vq_near_misses_follow_a_changed_codebook():
+    q = make("vq")
+    first = q.near_miss(torch.zeros(50, dtype=torch.long))
+    q.codebook.mul_(-1).add_(torch.randn_like(q.codebook))     # a different codebook, same object
+    expected = set(squared_distances_rank(q.codebook, 0)[:4])
+    assert set(q.near_miss(torch.zeros(200, dtype=torch.long)).tolist()) <= expected
+    assert first.shape == (50,)
+
+
+def squared_distances_rank(codebook: torch.Tensor, code: int) -> list[int]:
+    d = ((codebook - codebook[code]) ** 2).sum(-1)
+    d[code] = float("inf")
+    return d.argsort().tolist()

@@ -59,6 +59,7 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
     import numpy as np
 
     from arpctl.data.reader import ChunkDataset
+    from arpctl.evaluate.rollout import policy_device
     from arpctl.train.loop import evaluate_in_batches, split_episodes
 
     ds = ChunkDataset(args.dataset, horizon=cfg.tokenizer.horizon, history=cfg.train.history)
@@ -75,7 +76,7 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
                              "pass --all-episodes to score the training episodes")
     else:
         ids, episodes = np.arange(len(ds)), sorted(set(np.asarray(ds.episode_index_of_sample).tolist()))
-    metrics = evaluate_in_batches(policy.evaluate, ds, ids, 256, next(policy.parameters()).device)
+    metrics = evaluate_in_batches(policy.evaluate, ds, ids, 256, policy_device(policy))
     print_json({"run": str(run_dir), "dataset": str(args.dataset), "episodes": episodes,
                 "samples": int(len(ids)), **metrics})
     return 0

@@ -79,12 +79,21 @@ class VQ(Quantizer):
     @torch.no_grad()
     def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
         """One of the code's NEIGHBOURS nearest other codes (Euclidean), at random."""
-        distances = squared_distances(self.codebook, self.codebook)
-        distances.fill_diagonal_(float("inf"))
-        k = min(self.NEIGHBOURS, self.codebook_size - 1)
-        nearest = distances.topk(k, dim=1, largest=False).indices          # (codebook_size, k)
-        pick = torch.randint(0, k, indices.shape, device=indices.device)
+        nearest = self._nearest_codes()
+        pick = torch.randint(0, nearest.shape[1], indices.shape, device=indices.device)
         return nearest[indices.long(), pick]
+
+    def _nearest_codes(self) -> torch.Tensor:
+        """(codebook_size, k) neighbour table, rebuilt only when the codebook changed: in Stage II it is
+        frozen, and the K x K distances cost ~9 ms a step at K = 1024."""
+        cached = getattr(self, "_neighbours", None)
+        if cached is None or not torch.equal(cached[0], self.codebook):
+            distances = squared_distances(self.codebook, self.codebook)
+            distances.fill_diagonal_(float("inf"))
+            k = min(self.NEIGHBOURS, self.codebook_size - 1)
+            cached = (self.codebook.clone(), distances.topk(k, dim=1, largest=False).indices)
+            self._neighbours = cached
+        return cached[1]
 
     @torch.no_grad()
     def _initialise(self, flat: torch.Tensor) -> None:

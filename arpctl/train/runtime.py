@@ -37,5 +37,5 @@ def resolve_runtime(cfg: RunConfig) -> Runtime:
     precision = resolve_precision(cfg.train.precision, device)
     init_process_group(ranks, device)
     if not ranks.main:
-        logging.getLogger("arpctl").setLevel(logging.WARNING)  # one rank speaks
+        log.setLevel(logging.WARNING)  # one rank speaks
     return Runtime(device, precision, ranks)

@@ -28,10 +28,6 @@ def sharded_batch(active: bool = True):
         _sharded = previous
 
 
-def in_sharded_batch() -> bool:
-    return _sharded
-
-
 class _GatherShards(torch.autograd.Function):
     """all_gather along dim 0 with a gradient: each rank gets back the summed gradient of its slice."""
 
