@@ -108,3 +108,14 @@ def test_emit_force_never_replaces_a_folder_arpctl_did_not_write(tmp_path, capsy
     assert main(args) == 2
     assert "submit.sh" in capsys.readouterr().err
     assert (precious / "thesis.tex").read_text() == "years of work"
+
+
+@pytest.mark.parametrize("where", ["abl", "abl/scripts", "."])
+def test_emit_dir_may_not_overlap_the_ablation(tmp_path, capsys, where):
+    """DIR inside --out (or --out inside DIR) would be deleted by --force or by the ablation itself."""
+    scripts = tmp_path / where
+    assert main(["ablate", "core", "--task", "reach-v3", "--out", str(tmp_path / "abl"),
+                 "--emit", "slurm", str(scripts)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"--emit slurm {scripts}:" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "abl").exists() and not (scripts / "submit.sh").exists()

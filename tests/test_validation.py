@@ -137,6 +137,20 @@ def test_ablate_checks_every_cell_option_before_collecting(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_ablate_parses_each_cell_as_train_would(tmp_path, capsys):
+    """A variant flag `arpctl train` does not know stops the grid before anything runs, naming the cell."""
+    spec = tmp_path / "typo.toml"
+    spec.write_text('title = "t"\ncaption = "c"\nmarker_columns = []\n'
+                    '[metric]\nkey = "success_rate"\nlabel = "S"\nunit = "%"\nhigher_is_better = true\n'
+                    '[[variants]]\nname = "irh"\nlabel = "IRH"\nargs = ["--head", "irh"]\ndefault = true\n'
+                    '[[variants]]\nname = "typo"\nlabel = "Typo"\nargs = ["--irh-stepz", "3"]\n')
+    out = tmp_path / "abl"
+    assert main(["ablate", str(spec), "--task", TASK, "--out", str(out), "--baseline", "bc"]) == 2
+    line = one_error_line(capsys)
+    assert f"cell {TASK}/typo/seed-0:" in line and "--irh-stepz" in line
+    assert not out.exists()
+
+
 def test_stderr_carries_only_arpctl_lines(tmp_path):
     """PyOpenGL's "No OpenGL_accelerate module loaded" came first on stderr of every collect."""
     done = subprocess.run([sys.executable, "-m", "arpctl", "collect", "metaworld", "--task", TASK, "--episodes", "1",

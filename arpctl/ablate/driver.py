@@ -100,34 +100,26 @@ def _to_collect(columns: list[Column], args: argparse.Namespace) -> list[Column]
     return [c for c in columns if args.task and not Path(c.dataset, "meta", "info.json").is_file()]
 
 
-def check_cell_options(cells: list[Cell]) -> None:
-    """Each cell's `arpctl train` options as the config they make, validated before any demo or cell runs."""
-    from arpctl.config import FLAGS, RunConfig, apply_override, apply_preset
+class _TrainArgumentParser(argparse.ArgumentParser):
+    """`arpctl train`'s own options; a flag it refuses is a usage error here, not an exit."""
 
-    for args in dict.fromkeys(tuple(cell.train_args) for cell in cells):
-        flags, sets, preset, i = [], [], None, 0
-        while i < len(args):
-            name, has_value, value = args[i].partition("=")
-            dest = name[2:].replace("-", "_")
-            if name in ("--set", "--preset") or dest in FLAGS:
-                value = value if has_value else args[i + 1]
-                i += 1 if has_value else 2
-                if name == "--preset":
-                    preset = value
-                elif name == "--set":
-                    sets.append(value)
-                else:
-                    section, key = FLAGS[dest]
-                    listed = isinstance(getattr(getattr(RunConfig(), section), key), tuple)
-                    flags.append(f"{section}.{key}=" + (f"[{value}]" if listed else value))
-            else:
-                i += 1  # a switch such as --no-progress
-        cfg = RunConfig()
-        if preset:
-            apply_preset(cfg, preset)
-        for assignment in flags + sets:  # as `arpctl train` applies them: preset, flags, then --set
-            apply_override(cfg, assignment)
-        cfg.validate()
+    def error(self, message: str):
+        raise UsageError(message)
+
+
+def check_cell_options(cells: list[Cell]) -> None:
+    """Each cell's `arpctl train` line, parsed and built into a config as `arpctl train` does it,
+    so a bad option stops the ablation before any demo or cell runs."""
+    from arpctl.commands.train import add_arguments
+    from arpctl.train.driver import build_config
+
+    parser = _TrainArgumentParser(prog="arpctl train", add_help=False)
+    add_arguments(parser)
+    for cell in cells:
+        try:
+            build_config(parser.parse_args(cell.train_command()[2:]))  # without "arpctl train"
+        except ArpctlError as err:
+            raise UsageError(f"cell {cell.id}: {err}") from None
 
 
 def _check_folder(root: Path, force: bool) -> None:
@@ -220,6 +212,8 @@ def ablate_from_args(args: argparse.Namespace) -> int:
 
         resolve_device(args.device)  # here, not in every cell: CUDA asked for and absent is one line
     check_not_an_input(root, args.dataset or [])
+    if emit is not None:  # --force replaces DIR: it may not be, hold or lie inside the ablation or its data
+        check_not_an_input(emit, [root, *(args.dataset or [])], option="--emit slurm")
     _check_folder(root, args.force)
     columns = _columns(args, root)
     plan = Plan(args.table, columns, args.seeds, args.budget, _options(args), baselines)
