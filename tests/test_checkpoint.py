@@ -4,7 +4,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from arpctl.train.checkpoint import load_stage, save_stage, stage_state
+from arpctl.train.checkpoint import load_stage, restore_rng, save_stage, stage_state
 from arpctl.util.errors import ArpctlError
 
 
@@ -29,7 +29,12 @@ def test_round_trip_restores_weights_optimizer_and_rng(tmp_path):
     assert state["epoch"] == 3 and "optimizer" not in state
     for a, b in zip(model.state_dict().values(), other.state_dict().values()):
         assert torch.equal(a, b)
+    after_load = torch.get_rng_state()
+    restore_rng(tmp_path / "stage", rank=0, device=torch.device("cpu"))
     assert torch.equal(torch.rand(3), expected_next)
+    # loading weights (as eval does) leaves the caller's RNG alone; only a resuming trainer restores it
+    torch.set_rng_state(after_load)
+    assert not torch.equal(torch.rand(3), expected_next)
     # one more identical optimizer step keeps both in lockstep (moments were restored)
     x = torch.randn(5, 4)
     for m, o in ((model, opt), (other, other_opt)):

@@ -102,6 +102,7 @@ def load_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Opti
     """Restore a stage checkpoint in place; returns its state.json (without the optimizer skeleton).
 
     The optimizer's moments move to its parameters' device (torch's load_state_dict does that).
+    The RNG states stay untouched: only a resumed trainer restores them (`restore_rng`).
     """
     folder = Path(folder)
     load_weights(folder, model)
@@ -114,13 +115,6 @@ def load_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Opti
             _restore_optimizer(optimizer, tensors, skeleton)
         except (KeyError, ValueError, TypeError, AttributeError, RuntimeError) as err:
             raise ArpctlError(f"{path}: does not fit the model's optimizer ({_first_line(err)})") from None
-    rng = load_rng(folder)
-    if rng:
-        # one process saved "torch"; a data-parallel run "torch.rank<r>" (the trainer restores each rank's)
-        try:
-            torch.set_rng_state(rng["torch"] if "torch" in rng else rng["torch.rank0"])
-        except (KeyError, TypeError, RuntimeError) as err:
-            raise ArpctlError(f"{folder / 'rng.safetensors'}: not a torch RNG state ({_first_line(err)})") from None
     return state
 
 
@@ -140,6 +134,21 @@ def _read_state(path: Path) -> dict:
             raise ArpctlError(f"{path}: field '{key}': expected "
                               f"{'true or false' if kind is bool else 'an integer >= 0'}, got {value!r}")
     return state
+
+
+def restore_rng(folder: Path, rank: int, device: torch.device) -> None:
+    """Set this process's torch RNG (and its GPU's) to the states saved with the stage for `rank`.
+
+    One process saved "torch"; a data-parallel run "torch.rank<r>" (and "cuda.rank<r>") per rank."""
+    rng = load_rng(folder)
+    try:
+        mine = rng.get(f"torch.rank{rank}", rng.get("torch"))
+        if mine is not None:
+            torch.set_rng_state(mine)
+        if device.type == "cuda" and f"cuda.rank{rank}" in rng:
+            torch.cuda.set_rng_state(rng[f"cuda.rank{rank}"], device)
+    except (TypeError, RuntimeError) as err:
+        raise ArpctlError(f"{folder / 'rng.safetensors'}: not a torch RNG state ({_first_line(err)})") from None
 
 
 def load_rng(folder: Path) -> dict[str, torch.Tensor]:

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from arpctl.train.checkpoint import load_rng, load_stage, save_stage, stage_state
+from arpctl.train.checkpoint import load_stage, restore_rng, save_stage, stage_state
 from arpctl.train.devices import to_device
 from arpctl.train.distributed import (average_gradients, barrier, broadcast_buffers, broadcast_parameters,
                                       gather_rng_states, mean_over_ranks)
@@ -162,12 +162,7 @@ class StageTrainer:
         if saved_world != self.ranks.world and not state.get("done"):
             raise UsageError(f"{self.folder}: trained with {saved_world} process(es); resume it with "
                              f"--nproc {saved_world} (got {self.ranks.world})")
-        rng = load_rng(self.folder)
-        mine = rng.get(f"torch.rank{self.ranks.rank}", rng.get("torch"))
-        if mine is not None:
-            torch.set_rng_state(mine)
-        if self.device.type == "cuda" and f"cuda.rank{self.ranks.rank}" in rng:
-            torch.cuda.set_rng_state(rng[f"cuda.rank{self.ranks.rank}"], self.device)
+        restore_rng(self.folder, self.ranks.rank, self.device)
         if self.scaler is not None and "grad_scaler" in state:
             self.scaler.load_state_dict(state["grad_scaler"])
         return state["epoch"], state["step"], state
