@@ -33,11 +33,12 @@ def test_a_sampling_policy_draws_per_episode(run):
     # top-k sampling: each episode plans alone with its own generator, so the draws match a serial run
     from arpctl.envs.metaworld import metaworld_env_factory
     from arpctl.evaluate.driver import load_finished_policy
-    from arpctl.evaluate.rollout import evaluate_policy, open_envs, samples_actions
+    from arpctl.evaluate.rollout import evaluate_policy, open_envs
 
     cfg, meta, policy = load_finished_policy(run, "cpu")
+    assert not policy.samples_actions  # greedy tokens, a deterministic IRH
     policy.cfg.prior.top_k, policy.cfg.prior.temperature = 5, 1.0
-    assert samples_actions(policy)
+    assert policy.samples_actions
     factory = metaworld_env_factory(meta, max_steps=40)
     results = []
     for workers in (0, 2):

@@ -193,6 +193,17 @@ def test_generative_samples_follow_the_generator(name):
     assert not torch.allclose(a, c)
 
 
+@pytest.mark.parametrize("name", list(HEADS))
+def test_samples_flag_says_whether_the_generator_matters(name):
+    """Evaluation plans each episode alone, with its own generator, exactly for heads that say they sample."""
+    head = perturbed(make(name, ddpm_train_steps=20, ddpm_infer_steps=20))
+    cond, base, _ = fixed_batch()
+    with torch.no_grad():
+        a = head.sample(cond, base, generator=torch.Generator().manual_seed(0))
+        c = head.sample(cond, base, generator=torch.Generator().manual_seed(1))
+    assert head.samples == (not torch.equal(a, c))
+
+
 def test_ddpm_rejects_more_inference_than_train_steps_and_records_the_residual_range():
     with pytest.raises(UsageError, match="ddpm_infer_steps"):
         make("ddpm", ddpm_train_steps=10, ddpm_infer_steps=11)

@@ -104,11 +104,6 @@ def run_episode(policy, env, task_index: int, seed: int, execute_steps: int, rec
     return episode.record()
 
 
-def samples_actions(policy) -> bool:
-    """True when acting draws random numbers (top-k token sampling, a diffusion or flow head)."""
-    return bool(policy.cfg.prior.top_k) or policy.cfg.head.name in ("ddpm", "flow")
-
-
 def _batch_of(batches: list[dict]) -> dict:
     return {"images": {c: torch.cat([b["images"][c] for b in batches]) for c in batches[0]["images"]},
             "states": torch.cat([b["states"] for b in batches]),
@@ -139,7 +134,7 @@ def _episodes_in_workers(policy, workers: EvalWorkers, task_index: int, seeds: l
             running[w] = Episode(index, seed, workers.receive(w), history, cameras, record_video, device)
         order = sorted(running)
         batches = [running[w].window.batch(task_index) for w in order]
-        if samples_actions(policy):
+        if policy.samples_actions:
             chunks = [policy.act(to_device(b, device), generator=running[w].generator)[0]
                       for w, b in zip(order, batches)]
         else:

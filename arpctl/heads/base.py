@@ -71,6 +71,7 @@ class RefinementHead(nn.Module):
     """
 
     name: str = ""
+    samples: bool = False  # True where `sample` draws noise (its output depends on the generator)
 
     @property
     def passes_per_sample(self) -> int:

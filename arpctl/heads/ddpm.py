@@ -41,6 +41,7 @@ Step = tuple[int, float, float, float, float, float, float]
 
 
 class DDPMHead(RefinementHead):
+    samples = True
     name = "ddpm"
 
     def __init__(self, cond_dim: int, horizon: int, action_dim: int, cfg: HeadConfig):

@@ -15,6 +15,7 @@ from arpctl.heads.base import RefinementHead, ResidualNet, gaussian_like
 
 
 class FlowHead(RefinementHead):
+    samples = True
     name = "flow"
 
     def __init__(self, cond_dim: int, horizon: int, action_dim: int, cfg: HeadConfig):

@@ -19,6 +19,8 @@ from arpctl.models.policy import Normalizer, executed_l1, masked_l1, observation
 
 
 class BCPolicy(nn.Module):
+    samples_actions = False  # one regression, no random draws when acting
+
     def __init__(self, cfg: RunConfig, meta: DatasetMeta):
         super().__init__()
         self.cfg, self.meta = cfg, meta

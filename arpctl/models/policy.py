@@ -162,6 +162,11 @@ class ARPPolicy(nn.Module):
                                 cfg.prior.layers, cfg.prior.heads, n_ctx, dropout=cfg.prior.dropout)
         self.head = build_head(cfg.head.name, dim, cfg.tokenizer.horizon, meta.action_dim, cfg.head)
 
+    @property
+    def samples_actions(self) -> bool:
+        """True when acting draws random numbers: top-k token sampling, or a head that samples noise."""
+        return bool(self.cfg.prior.top_k) or self.head.samples
+
     def _dummy_batch(self, b: int) -> dict:
         h = self.cfg.train.history
         shapes = self.meta.image_shapes
