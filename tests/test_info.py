@@ -51,3 +51,16 @@ def test_unknown_folder(tmp_path, capsys):
     (tmp_path / "meta/info.json").write_text(json.dumps({"codebase_version": "v2.1"}))
     assert main(["info", str(tmp_path)]) == 1
     assert "info.json: field 'fps' missing" in capsys.readouterr().err
+
+
+def test_a_scalar_action_shape_is_a_one_line_error(dataset, tmp_path, capsys):
+    import shutil
+
+    copy = tmp_path / "ds"
+    shutil.copytree(dataset, copy)
+    info = json.loads((copy / "meta/info.json").read_text())
+    info["features"]["action"]["shape"] = []
+    (copy / "meta/info.json").write_text(json.dumps(info))
+    assert main(["info", str(copy)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("info.json: feature 'action' has shape [], expected [dim]") and len(err.splitlines()) == 1

@@ -21,19 +21,21 @@ def describe_dataset(root: Path) -> dict:
     """Episodes, frames, fps, features with shapes, tasks, and a stats summary."""
     from arpctl.data.checks import read_stats
     from arpctl.data.episode import ACTION, STATE
-    from arpctl.data.reader import load_info, read_tasks
+    from arpctl.data.reader import load_info, read_tasks, vector_dim
     from arpctl.util.fsutil import read_json
+    from arpctl.util.outpath import DATASET
 
     info = load_info(root)
     tasks = read_tasks(root)
-    dims = {k: f["shape"][0] for k, f in info["features"].items() if k in (ACTION, STATE)}
+    where = root / "meta" / "info.json"
+    dims = {k: vector_dim(info["features"], k, where) for k in (ACTION, STATE) if k in info["features"]}
     stats = {k: {s: v.tolist() for s, v in values.items()} for k, values in read_stats(root, dims).items()}
     summary = {
         k: {s: stats[k][s] for s in ("mean", "std", "min", "max") if s in stats[k]}
         for k, f in info["features"].items() if k in stats and f["dtype"] not in ("video", "image")
         and k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")
     }
-    provenance_path = root / "meta" / "arpctl_provenance.json"
+    provenance_path = root / DATASET.marker  # what collect/convert record about how they made it
     return {
         "dataset": str(root),
         "codebase_version": info["codebase_version"],

@@ -86,7 +86,7 @@ def _read_parquet(path: Path, columns: list[str] | None = None, columns_only: li
     return table
 
 
-def _vector_dim(features: dict, key: str, where: Path) -> int:
+def vector_dim(features: dict, key: str, where: Path) -> int:
     shape = features[key]["shape"]
     if len(shape) != 1 or not isinstance(shape[0], int) or shape[0] < 0:
         raise DataError(f"{where}: feature '{key}' has shape {shape}, expected [dim]")
@@ -168,8 +168,8 @@ class ChunkDataset:
         if ACTION not in features:
             raise DataError(f"{where}: no '{ACTION}' feature (the dataset has: {', '.join(features)}); "
                             f"arpctl learns actions")
-        self.action_dim = _vector_dim(features, ACTION, where)
-        self.state_dim = _vector_dim(features, STATE, where) if STATE in features else 0
+        self.action_dim = vector_dim(features, ACTION, where)
+        self.state_dim = vector_dim(features, STATE, where) if STATE in features else 0
         if STATE not in features:
             log.info("%s: no '%s' feature: the policy sees images only", self.root, STATE)
         self.video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]

@@ -82,27 +82,29 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
     return 0
 
 
-def check_eval_options(args: argparse.Namespace, horizon: int | None = None) -> None:
-    """Usage errors before any rollout (0 actions executed per plan would re-plan forever).
-
-    `horizon`: the run's chunk length, once the run is read."""
+def check_eval_options(args: argparse.Namespace) -> None:
+    """Usage errors before the run is read (0 actions executed per plan would re-plan forever)."""
     if args.episodes < 1:
         raise UsageError(f"--episodes: expected >= 1, got {args.episodes}")
     if args.seed < 0:
         raise UsageError(f"--seed: expected >= 0, got {args.seed}")
     if args.eval_workers < 0:
         raise UsageError(f"--eval-workers: expected 0 or more, got {args.eval_workers}")
-    steps = args.execute_steps
-    if steps is not None and (steps < 1 or (horizon is not None and steps > horizon)):
-        expected = f"1..{horizon} (the run's chunk length)" if horizon is not None else ">= 1"
-        raise UsageError(f"--execute-steps: expected {expected}, got {steps}")
+    if args.execute_steps is not None and args.execute_steps < 1:
+        raise UsageError(f"--execute-steps: expected >= 1, got {args.execute_steps}")
+
+
+def check_execute_steps(steps: int | None, horizon: int) -> None:
+    """Once the run is read: a plan cannot execute more actions than its chunk holds."""
+    if steps is not None and steps > horizon:
+        raise UsageError(f"--execute-steps: expected 1..{horizon} (the run's chunk length), got {steps}")
 
 
 def evaluate_run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run)
     check_eval_options(args)
     cfg, meta, policy = load_finished_policy(run_dir, args.device)
-    check_eval_options(args, cfg.tokenizer.horizon)
+    check_execute_steps(args.execute_steps, cfg.tokenizer.horizon)
     if args.dataset:
         return evaluate_offline(args, run_dir, cfg, meta, policy)
     return evaluate_in_metaworld(args, run_dir, cfg, meta, policy)
