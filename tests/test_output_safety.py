@@ -141,7 +141,7 @@ def test_leftovers_of_a_killed_write_are_removed_and_a_live_one_is_kept(tmp_path
     live = tmp_path / ".ds.tmp-live5678"
     live.mkdir()
     caplog.set_level(logging.INFO, logger="arpctl")  # not left to whichever test ran main() before
-    fd = try_lock(live)  # another process, still writing
+    fd = try_lock(live, directory=True)  # another process, still writing
     try:
         write_plain_dataset(out)
         assert hidden(tmp_path) == [live.name]
@@ -222,3 +222,10 @@ def test_disk_full(tmp_path, capsys):
         assert main(["train", str(data), "--out", str(disk / "run"), *QUICK]) == 1
         assert "No space left on device" in one_error_line(capsys, progress=True)
         assert list(disk.iterdir()) == []  # a run that never reached a checkpoint leaves no folder
+
+
+def test_locking_a_vanished_folder_creates_nothing(tmp_path):
+    """A leftover cleaned by another process between listing and locking is skipped, not made a file."""
+    gone = tmp_path / ".ds.tmp-gone"
+    assert try_lock(gone, directory=True) is None
+    assert not os.path.lexists(gone)

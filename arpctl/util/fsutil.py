@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import glob
 import json
 import logging
 import os
@@ -22,13 +23,20 @@ WORK_TAG = ".tmp-"    # `.<out>.tmp-XXXX`: a write in progress, locked by its wr
 LEGACY_TAG = ".old-"  # `.<out>.old-PID`: the previous output, parked by arpctl before 0.2 during a swap
 
 
-def try_lock(path: Path) -> int | None:
-    """An exclusive flock on a folder or a file (created if missing), or None when another process holds it.
+def try_lock(path: Path, directory: bool = False) -> int | None:
+    """An exclusive flock on a file (created if missing) or on an existing folder; None when another
+    process holds it, or when the folder is gone (another process cleaned it up first).
 
-    The lock lasts until the returned descriptor is closed, or the process dies.
+    The lock lasts until the returned descriptor is closed, or the process dies. The caller says which
+    kind `path` is: guessing from the disk could create a file where a folder just vanished.
     """
-    flags = os.O_RDONLY | os.O_DIRECTORY if Path(path).is_dir() else os.O_RDONLY | os.O_CREAT
-    fd = os.open(path, flags, 0o666)
+    flags = os.O_RDONLY | (os.O_DIRECTORY if directory else os.O_CREAT)
+    try:
+        fd = os.open(path, flags, 0o666)
+    except FileNotFoundError:
+        if directory:
+            return None
+        raise
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -45,15 +53,15 @@ def clean_interrupted(out: str | os.PathLike) -> None:
     out = Path(out)
     if not out.parent.is_dir():
         return
-    for leftover in sorted(out.parent.glob(f".{_glob_escape(out.name)}{WORK_TAG}*")):
-        fd = try_lock(leftover) if leftover.is_dir() else None
+    for leftover in sorted(out.parent.glob(f".{glob.escape(out.name)}{WORK_TAG}*")):
+        fd = try_lock(leftover, directory=True) if leftover.is_dir() else None
         if fd is None:
             continue
         try:
             _finish_leftover(out, leftover, leftover / "old")
         finally:
             os.close(fd)
-    for leftover in sorted(out.parent.glob(f".{_glob_escape(out.name)}{LEGACY_TAG}*")):
+    for leftover in sorted(out.parent.glob(f".{glob.escape(out.name)}{LEGACY_TAG}*")):
         pid = leftover.name.rsplit("-", 1)[-1]
         if leftover.is_dir() and pid.isdigit() and not _alive(int(pid)):
             _finish_leftover(out, leftover, leftover)
@@ -65,10 +73,6 @@ def _finish_leftover(out: Path, leftover: Path, previous: Path) -> None:
         log.warning("%s: restored it from %s, left by an interrupted write", out, previous)
     shutil.rmtree(leftover, ignore_errors=True)
     log.info("%s: removed %s, left by an interrupted write", out, leftover.name)
-
-
-def _glob_escape(name: str) -> str:
-    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
 
 
 def _alive(pid: int) -> bool:
@@ -85,7 +89,7 @@ def _make_work_dir(out: Path) -> tuple[Path, int]:
     """A hidden folder beside `out`, locked; another process's cleaning may win the lock first: try again."""
     for _ in range(100):
         work = Path(tempfile.mkdtemp(prefix=f".{out.name}{WORK_TAG}", dir=out.parent))
-        fd = try_lock(work)
+        fd = try_lock(work, directory=True)
         if fd is not None:
             return work, fd
     raise ArpctlError(f"{out.parent}: cannot create a private folder for writing {out.name}")
