@@ -68,8 +68,40 @@ def test_nproc_is_dropped_from_the_relaunched_command():
     assert without_nproc(["train", "d", "--nproc", "2", "--out", "r", "--nproc=3"]) == ["train", "d", "--out", "r"]
 
 
-def test_a_vq_codebook_follows_rank_0(demos, tmp_path, workers_import_this_checkout):
-    # the EMA codebook is a buffer that learns from each rank's slice: it is broadcast after every step
+def _update_a_vq_then_broadcast(rank: int, init_file: str, out: str) -> None:
+    """One of two gloo ranks: the same VQ, an EMA step on this rank's own latents, then broadcast_buffers."""
+    import torch
+    import torch.distributed as dist
+
+    from arpctl.quantizers.vq import VQ
+    from arpctl.train.distributed import broadcast_buffers
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2)
+    try:
+        torch.manual_seed(0)
+        vq = VQ(codebook_size=8, dim=3).train()
+        torch.manual_seed(100 + rank)  # each rank its own slice of the batch
+        vq(torch.randn(2, 16, 3, requires_grad=True))
+        before = {k: v.clone() for k, v in vq.state_dict().items()}
+        broadcast_buffers(vq)
+        torch.save({"before": before, "after": vq.state_dict()}, f"{out}/rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_broadcast_buffers_makes_every_rank_hold_rank_0s_codebook(tmp_path):
+    import torch
+    import torch.multiprocessing as mp
+
+    mp.spawn(_update_a_vq_then_broadcast, args=(str(tmp_path / "init"), str(tmp_path)), nprocs=2)
+    zero, one = (torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1))
+    assert not torch.equal(zero["before"]["codebook"], one["before"]["codebook"])  # the EMA step differed
+    for key, value in zero["before"].items():
+        assert torch.equal(one["after"][key], value), key  # rank 1 now holds rank 0's, every dtype included
+        assert torch.equal(zero["after"][key], value), key
+
+
+def test_a_vq_tokenizer_trains_data_parallel(demos, tmp_path, workers_import_this_checkout):
     run = tmp_path / "vq"
     assert main(["train", str(demos), "--out", str(run), *TINY, "--quantizer", "vq", "--stage", "tokenizer",
                  "--tokenizer-epochs", "2", "--steps-per-epoch", "2", "--device", "cpu", "--nproc", "2"]) == 0
