@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 
 from arpctl.config import RunConfig, apply_override, from_dict, to_dict
@@ -79,7 +81,11 @@ def test_presets_set_named_sizes_and_record_their_name():
     cpu = RunConfig()
     apply_preset(cpu, "cpu")
     assert cpu == RunConfig()
-    assert PRESETS["paper"] == PRESETS["quest"]  # the paper gives no sizes: QueST's (see config.py)
+    # the paper gives no sizes of its own and builds on QueST: the same model, under its own name
+    paper = RunConfig()
+    apply_preset(paper, "paper")
+    assert paper.preset == "paper" and dataclasses.replace(paper, preset="quest") == cfg
+    assert set(PRESETS) == {"cpu", "quest", "paper"}
     with pytest.raises(UsageError, match="--preset"):
         apply_preset(RunConfig(), "huge")
 
