@@ -45,6 +45,10 @@ def ordinal_of(grey: float) -> int:
 
 # -- LIBERO ----------------------------------------------------------------------------------------
 
+# a LIBERO-90 file name: the scene prefix and "_demo" suffix the converter strips from the task
+STOVE = "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
+
+
 def write_libero(path: Path, instruction: str, *, demos: int = 2, steps: int = 6, size: int = 16,
                  nan_at: tuple[int, int] | None = None, drop_obs: str | None = None,
                  problem_info: bool = True) -> Path:

@@ -10,15 +10,11 @@ from arpctl.data.reader import ChunkDataset
 from arpctl.sources.libero import read_libero
 from arpctl.sources.mcap import McapSource, find_bags
 from arpctl.sources.recipe import load_recipe
-from fixtures import (grey_of, mcap_file, ordinal_of, truncate, write_bag, write_libero,
+from cli_checks import leftovers
+from fixtures import (STOVE, grey_of, mcap_file, ordinal_of, truncate, write_bag, write_libero,
                       write_recipe)
 
-STOVE = "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
 DRAWER = "open_the_drawer_demo.hdf5"
-
-
-def leftovers(folder):
-    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
 def test_libero_round_trip(tmp_path, capsys):

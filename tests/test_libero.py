@@ -4,9 +4,8 @@ import pytest
 from arpctl.util.errors import DataError
 from arpctl.sources.libero import (ACTION_NAMES, STATE_NAMES, count_demos, instruction_from_filename,
                                    read_libero)
-from fixtures import MARKER, frame_grey, write_libero
+from fixtures import MARKER, STOVE, frame_grey, write_libero
 
-STOVE = "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
 
 
 @pytest.mark.parametrize("name, expected", [

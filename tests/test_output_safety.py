@@ -15,27 +15,14 @@ from arpctl.cli import main
 from arpctl.data.lerobot import write_dataset
 from arpctl.util.errors import ArpctlError
 from arpctl.util.fsutil import try_lock
-from fixtures import write_bag, write_libero, write_recipe
+from cli_checks import leftovers, one_error_line
+from fixtures import STOVE, write_bag, write_libero, write_recipe
 from run_fixtures import QUICK, write_plain_dataset
 
-STOVE = "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5"
-
-
-def hidden(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
 def files_of(folder: Path) -> dict:
     return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def one_error_line(capsys, progress: bool = False) -> str:
-    """The one line of the error (after progress bars' lines, where the command shows some)."""
-    err = capsys.readouterr().err.strip().splitlines()
-    if progress:
-        err = [line for line in err if not line.startswith("convert: ")]
-    assert len(err) == 1 and err[0].startswith("arpctl: error: ") and "Traceback" not in err[0], err
-    return err[0]
 
 
 # -- --out may never be, contain or sit inside an input ------------------------------------------
@@ -115,12 +102,12 @@ def test_a_slow_write_never_replaces_what_appeared_meanwhile(tmp_path):
     with pytest.raises(ArpctlError, match="appeared while this command ran"):
         write_dataset(_slow_episodes(lambda: write_plain_dataset(out, episodes=3)), out, fps=10,
                       robot_type="x", provenance={})
-    assert episodes_in(out) == 3 and hidden(tmp_path) == []
+    assert episodes_in(out) == 3 and leftovers(tmp_path) == []
     # --force was given for that dataset, but a third command replaced it meanwhile: kept as well
     with pytest.raises(ArpctlError, match="replaced by something else"):
         write_dataset(_slow_episodes(lambda: _replace(out, episodes=1)), out, fps=10, robot_type="x",
                       provenance={}, force=True)
-    assert episodes_in(out) == 1 and hidden(tmp_path) == []
+    assert episodes_in(out) == 1 and leftovers(tmp_path) == []
 
 
 def _replace(out: Path, episodes: int) -> None:
@@ -144,7 +131,7 @@ def test_leftovers_of_a_killed_write_are_removed_and_a_live_one_is_kept(tmp_path
     fd = try_lock(live, directory=True)  # another process, still writing
     try:
         write_plain_dataset(out)
-        assert hidden(tmp_path) == [live.name]
+        assert leftovers(tmp_path) == [live.name]
         assert "removed .ds.tmp-dead1234" in caplog.text
     finally:
         os.close(fd)
@@ -158,7 +145,7 @@ def test_a_kill_mid_swap_puts_the_old_output_back(tmp_path):
     out.rename(parked / "old")  # killed between moving the old one aside and renaming the new one in
     with pytest.raises(ArpctlError, match="already exists"):
         write_plain_dataset(out, seed=1)  # the old dataset is back, so it is not free
-    assert files_of(out) == before and hidden(tmp_path) == []
+    assert files_of(out) == before and leftovers(tmp_path) == []
 
 
 # -- disk and path errors: one line, exit 1, nothing left -----------------------------------------
@@ -215,12 +202,12 @@ def test_disk_full(tmp_path, capsys):
                 images[...] = np.random.default_rng(0).integers(0, 256, images.shape, dtype=np.uint8)
     with small_filesystem(tmp_path / "full", "1m") as disk:  # the dataset takes 1.6 MB
         assert main(["convert", "libero", str(demo), "--out", str(disk / "ds")]) == 1
-        assert "No space left on device" in one_error_line(capsys, progress=True)
+        assert "No space left on device" in one_error_line(capsys, skip=("convert: ",))
         assert list(disk.iterdir()) == []  # neither a dataset nor a hidden temp folder
     data = write_plain_dataset(tmp_path / "d")
     with small_filesystem(tmp_path / "tiny", "100k") as disk:  # config.json fits, the checkpoint does not
         assert main(["train", str(data), "--out", str(disk / "run"), *QUICK]) == 1
-        assert "No space left on device" in one_error_line(capsys, progress=True)
+        assert "No space left on device" in one_error_line(capsys, skip=("convert: ",))
         assert list(disk.iterdir()) == []  # a run that never reached a checkpoint leaves no folder
 
 

@@ -12,13 +12,8 @@ import pytest
 from arpctl.cli import main
 from arpctl.train.run_guard import LOCK
 from arpctl.util.fsutil import try_lock
+from cli_checks import one_error_line
 from run_fixtures import QUICK, write_plain_dataset
-
-
-def one_error_line(capsys) -> str:
-    err = [line for line in capsys.readouterr().err.strip().splitlines() if line.startswith("arpctl")]
-    assert len(err) == 1 and err[0].startswith("arpctl: error: "), err
-    return err[0]
 
 
 def train(data, run, *extra) -> int:

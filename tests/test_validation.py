@@ -8,14 +8,9 @@ import sys
 import pytest
 
 from arpctl.cli import main
+from cli_checks import one_error_line
 from mw_fixtures import TASK
 from run_fixtures import QUICK, write_plain_dataset
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("arpctl: error: ") and "Traceback" not in err[0], err
-    return err[0]
 
 
 @pytest.fixture(scope="module")
