@@ -93,6 +93,12 @@ def test_tiny_ablation_runs_and_rerun_reuses_cells(spec, tmp_path, capsys):
         assert evals and all(len(e["successes"]) == 1 for e in evals)
     assert {p: t for p, t in model_files(out).items() if "baseline-bc" not in p.parts} == before
 
+    # markdown: the table, then each row's difference to the best (one line per column)
+    assert main(["ablate", "table", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.index("| MLP") < text.index("Best - row, 95% bootstrap interval (percentage points)")
+    assert f"  {TASK}: best " in text and "BC baseline" in text.split("Best - row")[1]
+
     # the stored plan keeps the baseline; --plan lists its cells, with no Stage I to wait for
     assert main(ablate_args(spec, out, "--plan")) == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]

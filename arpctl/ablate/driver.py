@@ -140,18 +140,15 @@ def _collect(columns: list[Column], args: argparse.Namespace) -> None:
 
 
 def print_table(plan: Plan, spec, cells, fmt: str) -> None:
-    from arpctl.ablate.tables import render
+    """The table; in markdown also each row's difference to its column's best, with its 95% interval
+    (what the daggers stand for). The other formats carry the intervals themselves."""
+    from arpctl.ablate.tables import differences, render
 
-    sys.stdout.write(render(table_of(plan, spec, cells), fmt).rstrip("\n") + "\n")
-    sys.stdout.flush()
-
-
-def print_differences(root: Path) -> None:
-    """Each row's difference to its column's best, with its 95% interval (what the daggers stand for)."""
-    from arpctl.ablate.tables import differences
-
-    plan, spec, cells = load_ablation(root)
-    sys.stdout.write("\n" + "\n".join(differences(table_of(plan, spec, cells))) + "\n")
+    table = table_of(plan, spec, cells)
+    text = render(table, fmt).rstrip("\n") + "\n"
+    if fmt == "markdown":
+        text += "\n" + "\n".join(differences(table)) + "\n"
+    sys.stdout.write(text)
     sys.stdout.flush()
 
 

@@ -13,6 +13,7 @@ irh-steps (1, 2, 3, 5). Cells are normal run folders under --out/cells; finished
 so an interrupted ablation resumes where it stopped. Missing cells print as missing, never as zero.
 The table shows n (seeds x episodes) and bolds the best only when every other row is below it
 beyond noise (a 95% paired bootstrap over seeds and episodes); rows tied with it carry a dagger.
+In markdown, each row's difference to the best follows the table, with its 95% interval.
 `--baseline bc` adds a BC baseline row (rerun with it on a finished ablation: only its cells train).
 """
 

@@ -42,21 +42,22 @@ def run(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from arpctl.ablate.driver import ablate_from_args, print_differences
+    from arpctl.ablate.driver import ablate_from_args
+    from arpctl.commands import ablate as ablate_command
 
     log = logging.getLogger("arpctl")
     out = Path(args.out)
     log.info("arpctl demo: %d demos of %s, a core ablation (%d seeds, %d+%d epochs) -> %s",
              args.episodes, args.task, args.seeds, args.tokenizer_epochs, args.policy_epochs, out)
-    ablate_args = argparse.Namespace(
-        table="core", folder=None, dataset=None, task=[args.task], out=str(out), seeds=args.seeds,
-        budget="small", tokenizer_epochs=args.tokenizer_epochs, policy_epochs=args.policy_epochs,
-        eval_every=args.eval_every, eval_episodes=args.eval_episodes, set=[],
-        episodes=args.episodes, image_size=args.image_size, offline=False, jobs=args.jobs, plan=False,
-        prepare=False, format=args.format, plot=True, force=args.force, no_progress=args.no_progress,
-        baseline=args.baseline, preset=None, emit=None, device=None, eval_workers=None)
-    code = ablate_from_args(ablate_args)
-    if args.format == "markdown":  # the other formats carry the intervals themselves
-        print_differences(out)
+    # the demo is one `arpctl ablate core` line: parsed by ablate's own parser, so it gets every default
+    argv = ["core", "--task", args.task, "--out", str(out), "--seeds", str(args.seeds), "--budget", "small",
+            "--tokenizer-epochs", str(args.tokenizer_epochs), "--policy-epochs", str(args.policy_epochs),
+            "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
+            "--episodes", str(args.episodes), "--image-size", str(args.image_size), "--jobs", str(args.jobs),
+            "--format", args.format, "--plot", *(f"--baseline={name}" for name in args.baseline),
+            *(["--force"] if args.force else []), *(["--no-progress"] if args.no_progress else [])]
+    parser = argparse.ArgumentParser(prog="arpctl ablate")
+    ablate_command.add_arguments(parser)
+    code = ablate_from_args(parser.parse_args(argv))
     log.info("pictures: %s, %s; cells: %s", out / "curves.png", out / "tsne.png", out / "cells")
     return code
