@@ -14,6 +14,7 @@ import numpy as np
 from arpctl.data.episode import ACTION, STATE
 from arpctl.data.stats import from_json
 from arpctl.util.errors import DataError
+from arpctl.util.fieldtypes import fits
 from arpctl.util.fsutil import read_json
 
 
@@ -46,7 +47,7 @@ def check_info(info, path: Path) -> None:
         if not isinstance(feature, dict) or not isinstance(feature.get("shape"), list):
             raise DataError(f"{path}: feature '{name}' has no shape")
         shape = feature["shape"]
-        if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape):
+        if not (fits(shape, list[int]) and all(n >= 0 for n in shape)):
             raise DataError(f"{path}: feature '{name}' has shape {_short(shape)}, expected a list of sizes")
         if not isinstance(feature.get("dtype"), str):
             raise DataError(f"{path}: feature '{name}' has no dtype")

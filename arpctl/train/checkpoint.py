@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from arpctl.util.errors import ArpctlError
+from arpctl.util.fieldtypes import describe, fits
 from arpctl.util.fsutil import atomic_dir, read_json
 
 
@@ -130,9 +131,9 @@ def _read_state(path: Path) -> dict:
         if key not in state:
             raise ArpctlError(f"{path}: field '{key}' missing")
         value = state[key]
-        if not isinstance(value, kind) or (kind is int and (isinstance(value, bool) or value < 0)):
-            raise ArpctlError(f"{path}: field '{key}': expected "
-                              f"{'true or false' if kind is bool else 'an integer >= 0'}, got {value!r}")
+        if not fits(value, kind) or (kind is int and value < 0):
+            raise ArpctlError(f"{path}: field '{key}': expected {describe(kind)}"
+                              f"{' >= 0' if kind is int else ''}, got {value!r}")
     return state
 
 
