@@ -181,8 +181,9 @@ def test_inference_step_options_set_the_number_of_passes(name, overrides, passes
     assert calls[0] == passes == head.passes_per_sample
 
 
-@pytest.mark.parametrize("name", ["ddpm", "flow"])
-def test_generative_samples_follow_the_generator(name):
+@pytest.mark.parametrize("name", list(HEADS))
+def test_samples_follow_the_generator_exactly_where_a_head_says_it_samples(name):
+    """Evaluation plans each episode alone, with its own generator, for the heads whose `samples` is set."""
     head = perturbed(make(name, ddpm_train_steps=20, ddpm_infer_steps=20))
     cond, base, _ = fixed_batch()
     with torch.no_grad():
@@ -190,18 +191,7 @@ def test_generative_samples_follow_the_generator(name):
         b = head.sample(cond, base, generator=torch.Generator().manual_seed(0))
         c = head.sample(cond, base, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(a, b)
-    assert not torch.allclose(a, c)
-
-
-@pytest.mark.parametrize("name", list(HEADS))
-def test_samples_flag_says_whether_the_generator_matters(name):
-    """Evaluation plans each episode alone, with its own generator, exactly for heads that say they sample."""
-    head = perturbed(make(name, ddpm_train_steps=20, ddpm_infer_steps=20))
-    cond, base, _ = fixed_batch()
-    with torch.no_grad():
-        a = head.sample(cond, base, generator=torch.Generator().manual_seed(0))
-        c = head.sample(cond, base, generator=torch.Generator().manual_seed(1))
-    assert head.samples == (not torch.equal(a, c))
+    assert head.samples == (not torch.equal(a, c)) == (name in ("ddpm", "flow"))
 
 
 def test_ddpm_rejects_more_inference_than_train_steps_and_records_the_residual_range():
