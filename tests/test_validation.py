@@ -113,9 +113,10 @@ def test_bad_eval_options_exit_2_before_any_rollout(finished_run, capsys, option
 
 
 @pytest.mark.parametrize("options, needle", [
-    (["--episodes", "0"], "--episodes must be >= 1"),
-    (["--seed", "-1"], "--seed must be >= 0"),
-    (["--action-noise", "nan"], "--action-noise must be a finite number"),
+    (["--episodes", "0"], "--episodes: expected >= 1, got 0"),
+    (["--seed", "-1"], "--seed: expected >= 0, got -1"),
+    (["--action-noise", "nan"], "--action-noise: expected a finite number >= 0.0, got nan"),
+    (["--image-size", "7"], "--image-size: expected an even number >= 8, got 7"),
 ])
 def test_bad_collect_options_exit_2(tmp_path, capsys, options, needle):
     out = tmp_path / "d"
@@ -126,9 +127,11 @@ def test_bad_collect_options_exit_2(tmp_path, capsys, options, needle):
 
 def test_ablate_checks_every_cell_option_before_collecting(tmp_path, capsys):
     out = tmp_path / "abl"
-    for bad in (["--set", "train.lr=NaN"], ["--policy-epochs", "0"], ["--episodes", "0"]):
+    for bad, named in ((["--set", "train.lr=NaN"], "train.lr"), (["--policy-epochs", "0"], "--policy-epochs"),
+                       (["--episodes", "0"], "--episodes"), (["--jobs", "0"], "--jobs"),
+                       (["--image-size", "7"], "--image-size"), (["--eval-workers", "-1"], "--eval-workers")):
         assert main(["ablate", "core", "--task", TASK, "--out", str(out), *bad]) == 2
-        one_error_line(capsys)
+        assert named in one_error_line(capsys)
     assert not out.exists()
 
 

@@ -12,6 +12,7 @@ from arpctl.ablate.cells import (Cell, Column, Plan, build_cells, check_plan, de
                                  load_ablation, run_cells, save_plan, table_of)
 from arpctl.ablate.specs import check_baselines, list_specs, load_spec
 from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.options import check_at_least, check_image_size
 from arpctl.util.outpath import ABLATION, check_not_an_input, check_writable, is_free
 
 log = logging.getLogger("arpctl")
@@ -38,8 +39,7 @@ def _runtime(args: argparse.Namespace) -> list[str]:
         check_device_name(args.device)
         runtime += ["--device", args.device]
     if args.eval_workers is not None:
-        if args.eval_workers < 0:
-            raise UsageError(f"--eval-workers: expected 0 or more, got {args.eval_workers}")
+        check_at_least("--eval-workers", args.eval_workers, 0)
         runtime += ["--eval-workers", str(args.eval_workers)]
     return runtime
 
@@ -186,12 +186,9 @@ def ablate_from_args(args: argparse.Namespace) -> int:
         raise UsageError(f"ablate {args.table}: unexpected argument {args.folder!r}")
     if not args.out:
         raise UsageError(f"ablate {args.table}: --out DIR is required")
-    if args.seeds < 1 or args.jobs < 1:
-        raise UsageError("--seeds and --jobs must be at least 1")
-    if args.episodes < 1:
-        raise UsageError(f"--episodes: expected >= 1, got {args.episodes}")
-    if args.image_size < 8 or args.image_size % 2:
-        raise UsageError(f"--image-size: expected an even number >= 8, got {args.image_size}")
+    for option, value in (("--seeds", args.seeds), ("--jobs", args.jobs), ("--episodes", args.episodes)):
+        check_at_least(option, value, 1)
+    check_image_size("--image-size", args.image_size)
     if args.plan and args.prepare:
         raise UsageError("--plan and --prepare conflict: --plan runs nothing, --prepare writes the folder")
     if args.emit and args.prepare:

@@ -33,23 +33,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import math
-
-    from arpctl.util.errors import UsageError
+    from arpctl.util.options import check_at_least, check_image_size
     from arpctl.util.output import format_table, print_json
     from arpctl.sources.metaworld import collect_metaworld
 
     tasks = [t.strip() for value in args.task for t in value.split(",") if t.strip()]
-    if args.episodes < 1:
-        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.seed < 0:
-        raise UsageError(f"--seed must be >= 0, got {args.seed}")
-    if args.image_size < 8 or args.image_size % 2:
-        raise UsageError(f"--image-size must be an even number >= 8, got {args.image_size}")
-    if not (args.action_noise >= 0 and math.isfinite(args.action_noise)):
-        raise UsageError(f"--action-noise must be a finite number >= 0, got {args.action_noise}")
-    if args.max_steps < 1:
-        raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
+    check_at_least("--episodes", args.episodes, 1)
+    check_at_least("--seed", args.seed, 0)
+    check_image_size("--image-size", args.image_size)
+    check_at_least("--action-noise", args.action_noise, 0.0)
+    check_at_least("--max-steps", args.max_steps, 1)
     summary = collect_metaworld(tasks, args.episodes, args.out, seed=args.seed,
                                 image_size=args.image_size, camera=args.camera,
                                 action_noise=args.action_noise, force=args.force,

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.options import check_at_least
 from arpctl.util.output import print_json, print_jsonl
 from arpctl.train.run_folder import load_policy, read_run_config, stage_done
 
@@ -84,14 +85,10 @@ def evaluate_offline(args, run_dir: Path, cfg, meta, policy) -> int:
 
 def check_eval_options(args: argparse.Namespace) -> None:
     """Usage errors before the run is read (0 actions executed per plan would re-plan forever)."""
-    if args.episodes < 1:
-        raise UsageError(f"--episodes: expected >= 1, got {args.episodes}")
-    if args.seed < 0:
-        raise UsageError(f"--seed: expected >= 0, got {args.seed}")
-    if args.eval_workers < 0:
-        raise UsageError(f"--eval-workers: expected 0 or more, got {args.eval_workers}")
-    if args.execute_steps is not None and args.execute_steps < 1:
-        raise UsageError(f"--execute-steps: expected >= 1, got {args.execute_steps}")
+    check_at_least("--episodes", args.episodes, 1)
+    check_at_least("--seed", args.seed, 0)
+    check_at_least("--eval-workers", args.eval_workers, 0)
+    check_at_least("--execute-steps", args.execute_steps, 1)
 
 
 def check_execute_steps(steps: int | None, horizon: int) -> None:

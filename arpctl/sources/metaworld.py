@@ -18,6 +18,7 @@ import numpy as np
 
 from arpctl.data.episode import Episode
 from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.options import check_at_least
 
 log = logging.getLogger("arpctl")
 
@@ -140,8 +141,7 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
         raise UsageError("no Meta-World task given")
     for task in tasks:
         expert_policy(task)  # a bad name fails here, before anything is written
-    if episodes < 1:
-        raise UsageError(f"--episodes must be >= 1, got {episodes}")
+    check_at_least("--episodes", episodes, 1)
     guard_output(out, DATASET, force)
 
     record = CollectLog()
