@@ -154,8 +154,8 @@ class VisionConfig:
     shared_cameras: bool = True       # one CNN for every camera
     # relu/silu make a CNN training step ~1.6x faster than mish here (benchmarks/vision_speed.py), but
     # ARP with a relu CNN scored 0% at its first three evaluations on button-press-topdown-v3 where
-    # mish scored 65-75% (same data and Stage II code). silu scored 96% there against mish's 78%, and
-    # 75% against 76% on drawer-open, one seed each: mish stays until another activation wins over seeds
+    # mish scored 65-75% (same data and Stage II code). silu minus mish, ARP top-5 on button-press and
+    # drawer-open, fp32 and bf16 runs: +18, -1, -8, -18 points (mean -2): mish stays
     activation: str = "mish"          # mish | relu | silu
 
     SECTION: ClassVar[str] = "vision"
