@@ -25,6 +25,21 @@ def test_demo_stops_a_few_steps_after_success():
         assert successes[-EXTRA_STEPS - 1] and not successes[-EXTRA_STEPS - 2]
 
 
+def test_noisy_demos_execute_perturbed_actions_and_record_the_experts():
+    expert = expert_policy("reach-v3")
+    with MetaWorldEnv("reach-v3", image_size=16) as env:
+        clean, _ = record_demo(env, expert, 0, 0.0, np.random.default_rng(0))
+        noisy, ok = record_demo(env, expert, 0, 0.1, np.random.default_rng(0))
+        assert ok
+        # the same start gives the same expert action; the perturbed execution then drifts
+        assert np.array_equal(clean.actions[0], noisy.actions[0])
+        assert np.abs(noisy.states[1:6] - clean.states[1:6]).max() > 1e-4
+        # what was recorded is not what was executed: replaying it does not retrace the noisy states
+        env.reset(seed=0)
+        replayed = [env.step(a)[0]["state"] for a in noisy.actions[:5]]
+        assert np.abs(np.stack(replayed) - noisy.states[1:6]).max() > 1e-4
+
+
 def test_failed_demos_are_dropped_and_counted(tmp_path):
     # With 48 steps the reach expert makes it on seeds 0 and 2 but not on seed 1.
     summary = collect_metaworld("reach-v3", 2, tmp_path / "ds", image_size=16, max_steps=48,
