@@ -11,6 +11,7 @@ Goals: ARP beats BC on every task, by 10 points on average; the paper's Easy (91
 
   python benchmarks/quality.py --quick        # one seed, the five dev tasks
   python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 --policies arp
+  python benchmarks/quality.py --quick --tasks drawer-open-v3 -- --token-noise 0.2   # a train flag
 """
 
 from __future__ import annotations
@@ -47,11 +48,12 @@ def arpctl(argv: list[str]) -> int:
 HELDOUT_SEED = 50_000
 
 
-def collect(data: Path, task: str, episodes: int, seed: int, args) -> None:
+def collect(data: Path, task: str, episodes: int, seed: int, args, action_noise: float = 0.0) -> None:
     if (data / "meta" / "info.json").is_file():
         return
     code = arpctl(["collect", "metaworld", "--task", task, "--episodes", str(episodes), "--out", str(data),
-                   "--image-size", str(args.image_size), "--seed", str(seed), "--no-progress"])
+                   "--image-size", str(args.image_size), "--seed", str(seed), "--action-noise", str(action_noise),
+                   "--no-progress"])
     if code:
         raise SystemExit(f"collect {task} failed ({code})")
 
@@ -68,8 +70,9 @@ def heldout_scores(run: Path, data: Path) -> dict:
 
 
 def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
-    data = work / f"data-{task}-{args.image_size}"
-    collect(data, task, args.demos, 0, args)
+    noisy = f"-noise{args.action_noise:g}" if args.action_noise else ""
+    data = work / f"data-{task}-{args.image_size}{noisy}"
+    collect(data, task, args.demos, 0, args, args.action_noise)
     run = work / f"run-{policy}-{task}-seed{seed}"
     start = time.monotonic()
     code = arpctl(["train", str(data), "--out", str(run), "--force", "--policy", policy,
@@ -85,7 +88,7 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
     heldout = {}
     if args.heldout_demos:
         data = work / f"heldout-{task}-{args.image_size}"
-        collect(data, task, args.heldout_demos, HELDOUT_SEED, args)
+        collect(data, task, args.heldout_demos, HELDOUT_SEED, args)  # always the expert's own, no noise
         heldout = heldout_scores(run, data)
     return {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
             "profile_s": profile(run, seconds), "heldout": heldout,
@@ -136,6 +139,8 @@ def main() -> None:
     p.add_argument("--demos", type=int, default=10)
     p.add_argument("--heldout-demos", type=int, default=10, help="demos for the offline score (0: none) [10]")
     p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="collect the training demos with this action noise (collect --action-noise) [0]")
     p.add_argument("--tokenizer-epochs", type=int, default=100)
     p.add_argument("--policy-epochs", type=int, default=100)
     p.add_argument("--eval-every", type=int, default=10)
@@ -154,6 +159,7 @@ def main() -> None:
                 print(json.dumps(cells[-1]), file=sys.stderr)
     print(json.dumps({
         "benchmark": "quality", "seeds": seeds, "demos": args.demos, "image_size": args.image_size,
+        "action_noise": args.action_noise,
         "budget": {"tokenizer_epochs": args.tokenizer_epochs, "policy_epochs": args.policy_epochs,
                    "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "extra": args.extra},
         **summarize(cells, args.tasks, args.policies), "paper": PAPER, "bc_reference": BC_REFERENCE,
