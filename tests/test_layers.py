@@ -68,3 +68,14 @@ def test_no_import_reaches_up(path):
     wrong = [f"line {line}: {layer} imports {target}" for line, target in _imported(tree)
              if LAYERS[target] > LAYERS[layer] or (target == "commands" and layer not in ("commands", "cli"))]
     assert not wrong, f"{path.relative_to(PACKAGE)}: " + "; ".join(wrong)
+
+
+def test_checking_train_options_needs_no_torch():
+    """`ablate --plan` checks every cell's train line: parsing and building configs must not import torch."""
+    import subprocess
+    import sys
+
+    code = ("import sys, arpctl.ablate.driver, arpctl.train.options; "
+            "assert 'torch' not in sys.modules, 'torch was imported'")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr

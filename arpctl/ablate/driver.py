@@ -110,8 +110,7 @@ class _TrainArgumentParser(argparse.ArgumentParser):
 def check_cell_options(cells: list[Cell]) -> None:
     """Each cell's `arpctl train` line, parsed and built into a config as `arpctl train` does it,
     so a bad option stops the ablation before any demo or cell runs."""
-    from arpctl.train.options import add_arguments
-    from arpctl.train.driver import build_config
+    from arpctl.train.options import add_arguments, build_config
 
     parser = _TrainArgumentParser(prog="arpctl train", add_help=False)
     add_arguments(parser)

@@ -18,11 +18,12 @@ from typing import Any, Callable
 import torch
 
 from arpctl import __version__
-from arpctl.config import FLAGS, RESUMABLE, RunConfig, apply_override, apply_preset, to_dict
+from arpctl.config import RESUMABLE, RunConfig, to_dict
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json
 from arpctl.util.outpath import RUN, check_not_an_input, check_writable
 from arpctl.util.output import print_json
+from arpctl.train.options import build_config
 from arpctl.train.run_folder import CONFIG, describe_run, format_run, load_tokenizer, read_run_config, stage_done
 from arpctl.train.run_guard import COPY, FINGERPRINT, RunFolder, check_same_dataset, holds_run_files
 
@@ -32,36 +33,6 @@ STAGE_ONE_SECTIONS = ("tokenizer", "vision", "align")
 
 # (run folder, config, dataset meta, progress) -> an evaluator for train_policy, or None
 EvaluatorFactory = Callable[[Path, RunConfig, Any, bool], Any]
-
-
-def build_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
-    """The preset (or the resumed run's config), then the flags, then --set."""
-    preset = getattr(args, "preset", None)
-    if base is not None and preset not in (None, base.preset):
-        raise UsageError(f"--preset {preset}: the run was made with --preset {base.preset}")
-    cfg = base or RunConfig()
-    if base is None and preset:
-        apply_preset(cfg, preset)
-    for flag, (section, key) in FLAGS.items():
-        value = getattr(args, flag, None)
-        if value is not None:
-            setattr(getattr(cfg, section), key, value)
-    if getattr(args, "no_bf16", False):
-        if getattr(args, "precision", None) not in (None, "fp32"):
-            raise UsageError(f"--no-bf16 contradicts --precision {args.precision}")
-        cfg.train.precision = "fp32"
-    if getattr(args, "freeze_vision", False):
-        cfg.train.freeze_vision = True
-    for assignment in getattr(args, "set", []) or []:
-        apply_override(cfg, assignment)
-    cfg.dataset = str(args.dataset)
-    cfg.stage = args.stage
-    if getattr(args, "policy", None):
-        cfg.policy = args.policy
-    cfg.validate()
-    if cfg.policy == "bc" and getattr(args, "tokenizer_from", None):
-        raise UsageError("--tokenizer-from: --policy bc has no tokenizer")
-    return cfg
 
 
 def _flatten(doc: dict, prefix: str = "") -> dict:

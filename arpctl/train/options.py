@@ -1,8 +1,12 @@
-"""`arpctl train`'s options, here below the commands so that `ablate` can parse each cell's line with them."""
+"""`arpctl train`'s options and the config they build, here below the commands (and free of torch) so
+that `ablate` can check each cell's line with them before anything runs."""
 
 from __future__ import annotations
 
 import argparse
+
+from arpctl.config import FLAGS, RunConfig, apply_override, apply_preset
+from arpctl.util.errors import UsageError
 
 
 def _levels(text: str) -> tuple[int, ...]:
@@ -89,3 +93,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--eval-workers", type=int, metavar="N",
                    help="evaluate in N simulator processes, planning for all of them in one batch [0]")
     c.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [4]")
+
+
+def build_config(args: argparse.Namespace, base: RunConfig | None = None) -> RunConfig:
+    """The preset (or the resumed run's config), then the flags, then --set."""
+    preset = getattr(args, "preset", None)
+    if base is not None and preset not in (None, base.preset):
+        raise UsageError(f"--preset {preset}: the run was made with --preset {base.preset}")
+    cfg = base or RunConfig()
+    if base is None and preset:
+        apply_preset(cfg, preset)
+    for flag, (section, key) in FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            setattr(getattr(cfg, section), key, value)
+    if getattr(args, "no_bf16", False):
+        if getattr(args, "precision", None) not in (None, "fp32"):
+            raise UsageError(f"--no-bf16 contradicts --precision {args.precision}")
+        cfg.train.precision = "fp32"
+    if getattr(args, "freeze_vision", False):
+        cfg.train.freeze_vision = True
+    for assignment in getattr(args, "set", []) or []:
+        apply_override(cfg, assignment)
+    cfg.dataset = str(args.dataset)
+    cfg.stage = args.stage
+    if getattr(args, "policy", None):
+        cfg.policy = args.policy
+    cfg.validate()
+    if cfg.policy == "bc" and getattr(args, "tokenizer_from", None):
+        raise UsageError("--tokenizer-from: --policy bc has no tokenizer")
+    return cfg
