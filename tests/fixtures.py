@@ -15,6 +15,7 @@ import numpy as np
 
 START_NS = 1_700_000_000 * 1_000_000_000
 MARKER = (255, 0, 0)
+UNDECODABLE = b"\x00\x01\x00\x00\x07"  # a CDR header and one byte: no message type deserializes from it
 
 
 def at_ns(t: float) -> int:
@@ -110,7 +111,8 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
               camera_outage: tuple[float, float] | None = None, corrupt_frame: int | None = None,
               flipped_frame: int | None = None, action_until: float | None = None,
               extra_topic: bool = False, service_events: bool = False, storage: str = "mcap",
-              compression: str | None = None, split_at: float | None = None, texture: bool = False) -> Path:
+              compression: str | None = None, split_at: float | None = None, texture: bool = False,
+              undecodable: dict[str, tuple[int, ...]] | None = None) -> Path:
     """A rosbag2 folder (metadata.yaml + .mcap or .db3) with cameras, /joint_states and /action.
 
     image: "jpeg", "png", "rgb8", "bgr8" or "mono8". gaps: [a, b) seconds with no message at all;
@@ -123,10 +125,14 @@ def write_bag(path: Path, *, duration: float = 1.0, cameras: tuple[str, ...] = (
     or "sqlite3"; compression: None, "storage" (zstd MCAP chunks), "file" or "message" (zstd).
     split_at: the bag is split into two files at that second, as `ros2 bag record -b` does.
     texture: fine noise on every frame (JPEG scaling then shows in the pixels).
+    undecodable: topic -> which of its messages (0: its first; never that one) are recorded as
+    bytes that do not deserialize.
     """
     events = _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints, joint_hz,
                          action_hz, action_type, camera_latency, gaps, camera_outage, corrupt_frame,
                          flipped_frame, action_until, extra_topic, texture)
+    if undecodable:
+        events = _undecodable(events, undecodable)
     if split_at is None:
         return _write_events(path, events, storage, compression, service_events)
     parts = [_write_events(path.parent / f".{path.name}-part{i}", part, storage, compression, service_events)
@@ -213,6 +219,15 @@ def _bag_events(duration, cameras, camera_hz, camera_offset, image, size, joints
     return events
 
 
+def _undecodable(events: list, which: dict[str, tuple[int, ...]]) -> list:
+    counts: dict[str, int] = {}
+    out = []
+    for t_ns, topic, msg in events:
+        k = counts[topic] = counts.get(topic, -1) + 1
+        out.append((t_ns, topic, UNDECODABLE if k in which.get(topic, ()) else msg))
+    return out
+
+
 SERVICE_TOPIC = "/gripper/set_force/_service_event"
 SERVICE_TYPE = "example_interfaces/srv/AddTwoInts_Event"
 # rosbag2 (Jazzy) records a service event's definition as the .srv text, which rosbags cannot parse
@@ -230,10 +245,11 @@ def _write_events(path: Path, events: list, storage: str, compression: str | Non
     with writer:
         conns = {}
         for _, topic, msg in events:
-            if topic not in conns:
+            if topic not in conns and not isinstance(msg, bytes):
                 conns[topic] = writer.add_connection(topic, msg.__msgtype__, typestore=ts)
         for t_ns, topic, msg in events:
-            writer.write(conns[topic], t_ns, ts.serialize_cdr(msg, msg.__msgtype__))
+            data = msg if isinstance(msg, bytes) else ts.serialize_cdr(msg, msg.__msgtype__)
+            writer.write(conns[topic], t_ns, data)
         if service_events:
             conn = writer.add_connection(SERVICE_TOPIC, SERVICE_TYPE, msgdef=SERVICE_DEFINITION,
                                          rihs01="RIHS01_" + "5" * 64)

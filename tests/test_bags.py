@@ -166,6 +166,28 @@ def test_corrupt_chunk_stops_or_is_skipped_with_the_frames_it_affects(tmp_path, 
     assert lost.min() >= start - 0.11 and lost.max() <= end + 0.11
 
 
+@pytest.mark.parametrize("topic", ["/joint_states", "/cam/front"])
+def test_messages_that_do_not_deserialize_are_skipped_and_each_tick_takes_the_latest_good_one(tmp_path, topic):
+    # 10 fps from the first frame (5 ms): the tick at 105 ms would take joint state 21 or frame 3.
+    # The picks are found again in pass two by their place in the topic, past the skipped ones.
+    bad = {"/joint_states": (3, 21, 50, 181), "/cam/front": (3, 10, 22)}[topic]
+    bag = write_bag(tmp_path / "bag", undecodable={topic: bad})
+    recipe = write_recipe(tmp_path / "r.toml", time_base="header", extra='on_corrupt = "skip"')
+    with pytest.raises(DataError, match=f"{topic}: a message does not deserialize"):
+        convert(bag, write_recipe(tmp_path / "stop.toml", time_base="header"))
+    (ep,), source = convert(bag, recipe)
+    assert source.stats[0]["corrupt_messages"] == len(bad)
+    ticks = at_ns(0.005) + np.round(np.arange(ep.length) * 1e8).astype(np.int64)
+    hz, first = (200, 0.0) if topic == "/joint_states" else (30, 0.005)
+    good = np.array([i for i in range(int(1.0 * hz) + 1) if i not in bad and first + i / hz <= 1.0])
+    latest = good[np.searchsorted([at_ns(first + i / hz) for i in good], ticks, side="right") - 1]
+    if topic == "/joint_states":  # joint j0's position is its message's time
+        np.testing.assert_array_equal(ep.states[:, 0], (latest / hz).astype(np.float32))
+    else:
+        assert [ordinal_of(g) for g in grey_of(ep.images["image"])] == latest.tolist()
+    np.testing.assert_array_equal(ep.actions[:, 1], np.floor((ticks - at_ns(0) - 1_000) / 5e6))
+
+
 def test_flipped_bytes_in_a_jpeg_stop_or_drop_that_frame(tmp_path, recipe, skip_recipe, capsys):
     bag = write_bag(tmp_path / "bag", size=(96, 128), flipped_frame=6)   # 10 fps picks frames 0, 3, 6...
     with pytest.raises(DataError) as err:
