@@ -1,7 +1,11 @@
+import gc
+import tracemalloc
+
 import numpy as np
 import pytest
 
 from arpctl.util.errors import DataError
+from arpctl.sources import frame_decoding
 from arpctl.sources.mcap import McapSource, find_bags, resample, split_points
 from arpctl.sources.recipe import load_recipe
 from fixtures import (MARKER, at_ns, grey_of, mcap_file, ordinal_of, truncate, write_bag,
@@ -255,3 +259,51 @@ def test_truncated_before_any_chunk(tmp_path):
     truncate(mcap_file(bag), 0.1)
     with pytest.raises(DataError, match="nothing readable before the damage"):
         convert(bag, write_recipe(tmp_path / "r.toml"), salvage=True)
+
+
+# -- memory --------------------------------------------------------------------------------------
+
+# The bag libraries' own allocations (metadata parsing, generated deserializers, a chunk, its
+# index) vary by a few KB from bag to bag: left out, by the line that made each allocation.
+LIBRARIES = [tracemalloc.Filter(False, pattern) for pattern in ("*/ruamel/*", "*/rosbags/*", "<string>", "*/mcap/*")]
+
+
+def held_bytes(bag, recipe, monkeypatch) -> dict[str, int]:
+    """Bytes held for a bag as pass one ends (every time read) and as the first part comes."""
+    held = {}
+    plan = McapSource._plan
+
+    def traced() -> int:
+        gc.collect()  # garbage is not held
+        return sum(t.size for t in tracemalloc.take_snapshot().filter_traces(LIBRARIES).traces)
+
+    def at_plan(self, *args):
+        held["pass one"] = traced()
+        return plan(self, *args)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(McapSource, "_plan", at_plan)
+        tracemalloc.start()
+        episodes = iter(McapSource(find_bags([bag]), recipe))
+        try:
+            next(episodes)  # the source, paused with its first part out
+            held["first part"] = traced()
+        finally:
+            episodes.close()
+            tracemalloc.stop()
+    return held
+
+
+def test_memory_held_grows_by_a_message_time_not_a_python_object(tmp_path, monkeypatch):
+    """Between two bag lengths, what the conversion holds grows by about the 8 bytes of each message's
+    time, not by a Python object (or a full-rate joint/action row) a message or a tick."""
+    monkeypatch.setattr(frame_decoding, "PART_FRAMES", 32)  # a first part of the same size in both bags
+    recipe = load_recipe(write_recipe(tmp_path / "r.toml", fps=30))
+    kind = dict(image="rgb8", size=(120, 160))  # ~1 MiB chunks: a first part comes out of the same first chunk
+    held_bytes(write_bag(tmp_path / "warm", duration=0.5, **kind), recipe, monkeypatch)  # first imports
+    short, long = (held_bytes(write_bag(tmp_path / f"b{d}", duration=d, **kind), recipe, monkeypatch)
+                   for d in (2.0, 8.0))
+    messages = 6.0 * (30 + 200 + 200)   # a camera at 30 Hz, joint states and actions at 200 Hz
+    per_message = {k: (long[k] - short[k]) / messages for k in short}
+    assert per_message["pass one"] < 12, per_message
+    assert per_message["first part"] < 12, per_message

@@ -1,10 +1,11 @@
 """ROS 2 bags (rosbag2 folders, bare .mcap or .db3 files) -> Episodes on a fixed fps grid, per a Recipe.
 
-Two passes over each bag: the first reads every timestamp and the small messages (joints,
-actions) and plans the ticks; the second decodes only the camera frames that the ticks pick,
-in a few threads, straight into arrays of at most PART_FRAMES frames, and yields each part as
-soon as its frames are in (a long episode comes in parts, `Episode.continued`, so memory stays
-bounded whatever the recording's length).
+Two passes over each bag: the first reads every timestamp (and checks every joint and action
+message) and plans the ticks; the second decodes only the messages that the ticks pick (camera
+frames in a few threads), straight into arrays of at most PART_FRAMES frames, and yields each
+part as soon as its frames are in (a long episode comes in parts, `Episode.continued`). Between
+the passes a bag costs 8 bytes a message (its time) and a few per tick, so memory stays flat
+whatever the recording's length.
 
 What a bag lost is counted per bag in `McapSource.stats`: ticks without a fresh message, ticks
 a corrupt chunk may have changed, frames whose image is corrupt, topics that start late or end
@@ -97,7 +98,7 @@ def resample(times: dict[str, np.ndarray], fps: float, max_age: dict[str, float]
     hi = max(int(t[-1]) for t in times.values()) if hi is None else hi
     firsts, lasts = [], []
     for t in times.values():
-        inside = t[(t >= lo) & (t <= hi)]
+        inside = within(t, lo, hi)
         if inside.size == 0:
             return Resampled(np.zeros(0, np.int64), {s: np.zeros(0, np.int64) for s in times})
         firsts.append(int(inside[0]))
@@ -121,10 +122,19 @@ def resample(times: dict[str, np.ndarray], fps: float, max_age: dict[str, float]
     return Resampled(ticks[keep], {s: p[keep] for s, p in picks.items()}, stale, discarded)
 
 
+def within(t: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """The part of sorted `t` in [lo, hi]: a view, where a mask would copy every message's time."""
+    return t[np.searchsorted(t, lo, side="left"): np.searchsorted(t, hi, side="right")]
+
+
 def split_points(times: Iterable[np.ndarray], gap: float | None) -> list[tuple[int, int]]:
     """[lo, hi] ns spans separated by more than `gap` seconds with no message on any topic."""
-    merged = np.sort(np.concatenate(list(times)))
-    if gap is None or merged.size < 2:
+    times = [t for t in times if t.size]
+    if gap is None:  # one span: no need to merge every message's time
+        return [(min(int(t.min()) for t in times), max(int(t.max()) for t in times))]
+    merged = np.concatenate(times)
+    merged.sort()  # in place: one copy of every time, not two
+    if merged.size < 2:
         return [(int(merged[0]), int(merged[-1]))]
     cuts = np.flatnonzero(np.diff(merged) > gap * 1e9)
     starts = np.concatenate([[0], cuts + 1])
@@ -153,43 +163,35 @@ def damaged_ticks(ticks: np.ndarray, pick_times: dict[str, np.ndarray], topic_of
 
 # -- the source ----------------------------------------------------------------------------------
 
-class _Rows:
-    """A growing (n, d) float32 array (what the dataset stores): one row per message, no Python object each."""
-
-    def __init__(self) -> None:
-        self.data: np.ndarray | None = None
-        self.n = 0
-
-    def append(self, row: np.ndarray) -> None:
-        if self.data is None:
-            self.data = np.empty((1024, row.size), np.float32)
-        elif self.n == len(self.data):
-            self.data = np.concatenate([self.data, np.empty_like(self.data)])
-        self.data[self.n] = row
-        self.n += 1
-
-    def array(self) -> np.ndarray:
-        return np.zeros((0, 0), np.float32) if self.data is None else self.data[: self.n]
-
-
 @dataclass
 class _Index:
-    """Pass one's result for one stream: message times, and what each message is.
+    """Pass one's result for one stream: the time of each message it kept, in scan order.
 
-    `ids`: for a camera, the message's ordinal among its topic's messages in scan order (what pass
-    two counts); for state and action, its row in `values`.
+    A message's ordinal (its place among its topic's messages in scan order: what pass two
+    counts) is its place here, plus the corrupt messages skipped before it (`skipped`, rare). No
+    vector is kept: pass two decodes again the messages the ticks pick (at 30 fps, 15% of a 200 Hz
+    topic's), where keeping every row cost its bytes for every message of the recording.
     """
 
-    # int64 arrays, not lists: 8 bytes a message, where an hour of 200 Hz topics is millions of them
+    # an int64 array, not a list: 8 bytes a message, where an hour of 200 Hz topics is millions of them
     times: array = field(default_factory=lambda: array("q"))
-    ids: array = field(default_factory=lambda: array("q"))
-    values: _Rows = field(default_factory=_Rows)              # state/action vectors
+    skipped: list[int] = field(default_factory=list)          # ordinals of messages dropped as corrupt
 
-    def sorted(self) -> tuple[np.ndarray, np.ndarray]:
+    def sorted(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The times in time order, and that order (None: scan order is time order; no copy then)."""
         times = np.frombuffer(self.times, dtype=np.int64) if self.times else np.zeros(0, np.int64)
+        if np.all(times[1:] >= times[:-1]):
+            return times, None
         order = np.argsort(times, kind="stable")
-        ids = np.frombuffer(self.ids, dtype=np.int64) if self.ids else np.zeros(0, np.int64)
-        return times[order], ids[order]
+        return times[order], order
+
+    def ordinals(self, positions: np.ndarray) -> np.ndarray:
+        """Places in `times` (scan order) -> the messages' ordinals."""
+        if not self.skipped:
+            return positions
+        skipped = np.asarray(self.skipped, np.int64)
+        # the message at place k comes after the j-th skipped one when k >= skipped[j] - j
+        return positions + np.searchsorted(skipped - np.arange(skipped.size), positions, side="right")
 
 
 class McapSource:
@@ -231,10 +233,11 @@ class McapSource:
                 self._check_topics(bag, reader.topics)
             self._check_counts(bag, index)
             plans, stat = self._plan(bag, index, reader.damage)
+            del index  # pass two needs only the plans: every message's time goes before the frames come
             stat.update({"corrupt_messages": corrupt,
                          "service_event_topics_skipped": reader.service_event_topics})
             self.stats.append(stat)
-            yield from decode_episodes(self.recipe, bag, reader, plans, index, state_vec, action_vec, stat)
+            yield from decode_episodes(self.recipe, bag, reader, plans, state_vec, action_vec, stat)
         finally:
             reader.close()
 
@@ -295,7 +298,7 @@ class McapSource:
                 "state": r.state.topic, "action": r.action.topic}
 
     def _index(self, bag: Path, reader: Bag) -> tuple[dict[str, _Index], JointVector, Any, int]:
-        """Pass one: every timestamp; the state and action vectors; the count of corrupt messages."""
+        """Pass one: every timestamp; every state and action message checked; the corrupt ones counted."""
         recipe = self.recipe
         state_vec = JointVector(bag, recipe.state.topic, recipe.state.fields, recipe.state.joints)
         action_vec = None
@@ -322,20 +325,19 @@ class McapSource:
                     if recipe.on_corrupt != "skip":
                         raise DataError(f"{err} at t={log_ns / 1e9:.6f} s; {SKIP_HINT}") from None
                     corrupt += 1
+                    for name in names:
+                        index[name].skipped.append(ordinal)
                     continue
             stamp = stamp_ns(msg) if header_clock else None
             t_ns = log_ns if stamp is None else stamp
+            # every message is checked (a bad one is an error whichever ticks pick it); the vectors
+            # themselves are made again in pass two, for the messages the ticks pick
+            if "state" in names:
+                state_vec(msg, t_ns)
+            if "action" in names:
+                action_vec(msg, t_ns)
             for name in names:
-                entry = index[name]
-                entry.times.append(t_ns)
-                if name == "state":
-                    entry.ids.append(entry.values.n)
-                    entry.values.append(state_vec(msg, t_ns))
-                elif name == "action":
-                    entry.ids.append(entry.values.n)
-                    entry.values.append(action_vec(msg, t_ns))
-                else:
-                    entry.ids.append(ordinal)
+                index[name].times.append(t_ns)
         return index, state_vec, action_vec, corrupt
 
     @staticmethod
@@ -353,8 +355,8 @@ class McapSource:
         return {**ages, "state": r.age_limit(r.state), "action": r.age_limit(r.action)}
 
     def _plan(self, bag: Path, index: dict[str, _Index], damage: list[Damage]
-              ) -> tuple[list[tuple[Resampled, dict]], dict]:
-        """Ticks per episode; each pick turned into what it points at (a camera ordinal, a vector row)."""
+              ) -> tuple[list[tuple[np.ndarray, dict[str, np.ndarray]]], dict]:
+        """Per episode: its ticks, and per stream the ordinal of the message each tick picks."""
         recipe = self.recipe
         sorted_ = {name: entry.sorted() for name, entry in index.items()}
         times = {name: t for name, (t, _) in sorted_.items()}
@@ -372,12 +374,12 @@ class McapSource:
                 res = Resampled(res.ticks[~bad], {n: p[~bad] for n, p in res.picks.items()},
                                 res.stale, res.discarded)
             if res.ticks.size:
-                ordinals = {name: sorted_[name][1][res.picks[name]] for name in self._streams()}
-                plans.append((res, ordinals))
+                plans.append((res.ticks, {name: _ordinals(index[name], sorted_[name][1], res.picks[name])
+                                          for name in self._streams()}))
         if not plans:
             raise DataError(f"{bag}: no tick on the {recipe.fps:g} fps grid has a fresh message on every "
                             f"topic of {recipe.source} (check max_age and the topics' rates)")
-        stat = {"bag": str(bag), "episodes": len(plans), "frames": sum(p.ticks.size for p, _ in plans),
+        stat = {"bag": str(bag), "episodes": len(plans), "frames": sum(ticks.size for ticks, _ in plans),
                 "stale_ticks_dropped": stale, "ticks_discarded": discarded,
                 "messages": {name: len(entry.times) for name, entry in index.items()},
                 "started_late": late, "ended_early": early,
@@ -386,12 +388,17 @@ class McapSource:
         return plans, stat
 
 
+def _ordinals(entry: _Index, order: np.ndarray | None, picks: np.ndarray) -> np.ndarray:
+    """Picks (places in the sorted times) -> the picked messages' ordinals in scan order."""
+    return entry.ordinals(picks if order is None else order[picks])
+
+
 def _edge_losses(times: dict[str, np.ndarray], lo: int, hi: int, fps: float, topic_of: dict[str, str],
                  max_age: dict[str, float], late: dict, early: dict) -> None:
     """The grid runs from the last stream's first message to the first stream's last one: count the
     ticks a stream that starts late or ends early costs, against the span all streams cover together.
     A gap within the stream's max_age is its message rate, not a loss, and is not counted."""
-    inside = {n: t[(t >= lo) & (t <= hi)] for n, t in times.items()}
+    inside = {n: within(t, lo, hi) for n, t in times.items()}
     if any(t.size == 0 for t in inside.values()):
         return
     first = {n: int(t[0]) for n, t in inside.items()}
