@@ -249,10 +249,13 @@ class TrainConfig:
     seed: int = 0
     history: int = 1                  # h observation frames
     batch_size: int = 64
-    # 10 demos make ~10 steps an epoch: these budgets are ~1,000 steps a stage (measured: 80 Stage I
-    # epochs halve the reconstruction error of 20; Stage II at lr 1e-3 for 100 epochs refines, 3e-4 for 30 did not)
+    # 10 demos make ~11 steps an epoch (measured: 80 Stage I epochs halve the reconstruction error of
+    # 20; Stage II at lr 1e-3 for 100 epochs refines, 3e-4 for 30 did not). Stage II at 300 epochs
+    # (~3,300 steps) against 100, same tokenizers, seed 0: ARP 95% against 82% on button-press-topdown,
+    # the plain BC baseline 81% against 73% (and 86% against 79% on drawer-open); every held-out
+    # action error fell (CHANGELOG)
     tokenizer_epochs: int = 100
-    policy_epochs: int = 100
+    policy_epochs: int = 300
     # Stage I at 1e-3 saturated FSQ's tanh within the first epoch on reach-v3: every chunk one code
     # (perplexity 1.0, reconstruction no better than the mean action). 3e-4: perplexity 13, L1 0.032;
     # 1e-4 (QueST's): perplexity 32, L1 0.025 after 30 epochs (measured, same data)

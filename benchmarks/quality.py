@@ -142,8 +142,8 @@ def main() -> None:
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="collect the training demos with this action noise (collect --action-noise) [0]")
     p.add_argument("--tokenizer-epochs", type=int, default=100)
-    p.add_argument("--policy-epochs", type=int, default=100)
-    p.add_argument("--eval-every", type=int, default=10)
+    p.add_argument("--policy-epochs", type=int, default=300)
+    p.add_argument("--eval-every", type=int, default=30, help="10 evaluations over the 300 epochs")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--work", help="folder for data and runs [a temporary folder]")
     p.add_argument("--progress", action="store_true", help="show the training progress bars")

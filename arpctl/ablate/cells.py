@@ -33,11 +33,11 @@ log = logging.getLogger("arpctl")
 MANIFEST = "ablation.json"
 OFFLINE = "offline.json"
 
-# Training budgets (epochs) and the evaluation protocol. "paper": 20 episodes per evaluation,
-# evaluated regularly over training, top-5 score. "small": minutes per cell on a laptop CPU.
+# Training budgets (epochs) and the evaluation protocol. "paper": train's default budget, 20 episodes
+# per evaluation, 10 evaluations over training, top-5 score. "small": minutes per cell on a laptop CPU.
 BUDGETS = {
     "small": {"tokenizer_epochs": 40, "policy_epochs": 40, "eval_every": 10, "eval_episodes": 10},
-    "paper": {"tokenizer_epochs": 100, "policy_epochs": 100, "eval_every": 10, "eval_episodes": 20},
+    "paper": {"tokenizer_epochs": 100, "policy_epochs": 300, "eval_every": 30, "eval_episodes": 20},
 }
 # Stage I options: cells agreeing on all of these (and on the seed) can share one tokenizer
 STAGE_ONE_FLAGS = ("--preset", "--quantizer", "--fsq-levels", "--vq-codebook-size", "--vq-commitment", "--lfq-bits",

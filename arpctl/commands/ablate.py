@@ -33,8 +33,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="the ablation folder (cells, data, table)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per cell [3]")
     p.add_argument("--budget", choices=["small", "paper"], default="paper",
-                   help="training epochs and evaluation protocol: paper (100+100 epochs, 20 episodes every "
-                        "10 epochs, top-5 score) or small (40+40 epochs, 10 episodes) [paper]")
+                   help="training epochs and evaluation protocol: paper (100+300 epochs, 20 episodes every "
+                        "30 epochs, top-5 score) or small (40+40 epochs, 10 episodes) [paper]")
     p.add_argument("--tokenizer-epochs", type=int, help="override the budget's Stage I epochs")
     p.add_argument("--policy-epochs", type=int, help="override the budget's Stage II epochs")
     p.add_argument("--eval-every", type=int, help="override the budget's evaluation interval (policy epochs)")

@@ -77,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--lambda-t0", type=float, help="midpoint t0 (epochs) of lambda(n) [5]")
     s2.add_argument("--top-k", type=int, help="sample tokens from the top k; 0 = greedy [0]")
     s2.add_argument("--temperature", type=float, help="sampling temperature [1.0]")
-    s2.add_argument("--policy-epochs", type=int, help="[100]")
+    s2.add_argument("--policy-epochs", type=int, help="[300]")
     s2.add_argument("--policy-lr", type=float, help="Stage II learning rate [1e-3]")
 
     c = p.add_argument_group("data, schedule and evaluation")
