@@ -75,7 +75,10 @@ def test_checking_train_options_needs_no_torch():
     import subprocess
     import sys
 
-    code = ("import sys, arpctl.ablate.driver, arpctl.train.options; "
+    # check_cell_options imports what it needs when called, so the check must run, not just import
+    code = ("import sys; from pathlib import Path; "
+            "from arpctl.ablate.cells import Cell, Column; from arpctl.ablate.driver import check_cell_options; "
+            "check_cell_options([Cell(Column('t', 'data'), 'v', 0, Path('cell'), ['--head', 'mlp'])]); "
             "assert 'torch' not in sys.modules, 'torch was imported'")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
