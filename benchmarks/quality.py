@@ -90,24 +90,19 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
         data = work / f"heldout-{task}-{args.image_size}"
         collect(data, task, args.heldout_demos, HELDOUT_SEED, args)  # always the expert's own, no noise
         heldout = heldout_scores(run, data)
-    reused_stage1 = any(flag.startswith("--tokenizer-from") for flag in args.extra)
     return {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
-            "profile_s": profile(run, seconds, trained_stage1=not reused_stage1),
-            "heldout": heldout,
+            "profile_s": profile(run, seconds), "heldout": heldout,
             "score_top5": statistics.mean(sorted(rates, reverse=True)[:5]), "last": rates[-1],
             "curve": rates, "run": str(run)}
 
 
-def profile(run: Path, seconds: float, trained_stage1: bool = True) -> dict:
+def profile(run: Path, seconds: float) -> dict:
     """Where a cell's wall time went: each stage's training epochs, and the rest (mostly evaluation).
 
-    A Stage I reused through `-- --tokenizer-from` took none of this cell's time, though its
-    epochs are in the run's metrics too."""
+    Epochs copied from the run a `-- --tokenizer-from` names (`copied_from`) took none of it."""
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    stages = {stage: round(sum(r["time_s"] for r in records if r.get("stage") == stage), 1)
+    stages = {stage: round(sum(r["time_s"] for r in records if r.get("stage") == stage and "copied_from" not in r), 1)
               for stage in ("tokenizer", "policy")}
-    if not trained_stage1:
-        stages["tokenizer"] = 0
     return {"stage1_train": stages["tokenizer"], "stage2_train": stages["policy"],
             "evaluation_and_other": round(seconds - sum(stages.values()), 1)}
 

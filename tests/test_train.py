@@ -107,6 +107,8 @@ def test_every_head_trains_on_a_shared_tokenizer(demos, tokenizer_run, tmp_path,
                  "--tokenizer-epochs", "2", "--steps-per-epoch", "3", "--policy-epochs", "2",
                  "--lambda-t0", "0") == 0
     assert_same_weights(tokenizer_run / "tokenizer", run / "tokenizer")
+    # its Stage I epochs come along, marked as another run's (their time is not this run's)
+    assert [r.get("copied_from") for r in metrics(run, "tokenizer")] == [str(tokenizer_run)] * 2
     last = metrics(run, "policy")[-1]
     assert np.isfinite(last["train/prior_ce"]) and 0 <= last["val/token_acc"] <= 1
     capsys.readouterr()

@@ -150,13 +150,13 @@ def _copy_tokenizer(source: Path, run_dir: Path) -> None:
     if not target.exists():
         shutil.copytree(source / "tokenizer", run_dir / COPY)
         (run_dir / COPY).rename(target)
-    # its Stage I curves belong to this run too
+    # its Stage I curves belong to this run too; marked, so that no one counts their time as this run's
     from arpctl.train.loop import append_metrics
     from arpctl.util.jsonl import read_jsonl
     if not (run_dir / "metrics.jsonl").exists():
         for record in read_jsonl(source / "metrics.jsonl", bad_lines="skip"):
             if record.get("stage") == "tokenizer":
-                append_metrics(run_dir, record)
+                append_metrics(run_dir, {**record, "copied_from": str(source)})
 
 
 def _train_policy(run_dir: Path, cfg: RunConfig, ds, meta, split, evaluator, progress: bool, runtime) -> None:
