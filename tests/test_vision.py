@@ -4,7 +4,7 @@ import torch
 from arpctl.config import VisionConfig
 from arpctl.util.errors import UsageError
 from arpctl.models.observation import ObservationEncoder
-from arpctl.models.vision import ImageAugmentation, VisionEncoder
+from arpctl.models.vision import Float32GroupNorm, ImageAugmentation, Mish, VisionEncoder
 
 SMALL = VisionConfig(channels=(8, 16), visual_dim=24, state_dim_hidden=16)
 
@@ -138,9 +138,37 @@ def test_observation_input_errors_name_the_camera_or_field():
 
 
 @pytest.mark.parametrize("activation, module", [("relu", torch.nn.ReLU), ("silu", torch.nn.SiLU),
-                                                ("mish", torch.nn.Mish)])
+                                                ("mish", Mish)])
 def test_the_cnn_uses_the_configured_activation(activation, module):
     cfg = VisionConfig(channels=(8, 16), visual_dim=24, state_dim_hidden=16, activation=activation)
     enc = VisionEncoder(cfg, (32, 32))
-    kinds = {type(m) for m in enc.stages.modules()} & {torch.nn.ReLU, torch.nn.SiLU, torch.nn.Mish}
+    kinds = {type(m) for m in enc.stages.modules()} & {torch.nn.ReLU, torch.nn.SiLU, torch.nn.Mish, Mish}
     assert kinds == {module}
+
+
+def test_mish_is_torchs_mish_in_value_and_gradient():
+    x = torch.cat([torch.linspace(-30, 30, 601), torch.randn(1000) * 3]).requires_grad_(True)
+    ours = Mish()(x)
+    ours.backward(torch.ones_like(ours))
+    ours_grad, x.grad = x.grad.clone(), None
+    reference = torch.nn.functional.mish(x.double())
+    reference.backward(torch.ones_like(reference))
+    assert ours.dtype == torch.float32
+    torch.testing.assert_close(ours.double(), reference.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ours_grad, x.grad, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():   # acting takes torch's kernel: the same values
+        torch.testing.assert_close(Mish()(x), ours.detach())
+
+
+def test_groupnorm_and_mish_compute_in_float32_under_bf16_autocast():
+    torch.manual_seed(0)
+    norm = Float32GroupNorm(4, 8)
+    stock = torch.nn.GroupNorm(4, 8)
+    stock.load_state_dict(norm.state_dict())          # same parameters: old checkpoints load
+    x = torch.randn(2, 8, 5, 5).bfloat16().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = Mish()(norm(x))
+    assert y.dtype == torch.float32
+    torch.testing.assert_close(norm(x), stock(x.float()))
+    y.sum().backward()
+    assert x.grad is not None and x.grad.dtype == torch.bfloat16

@@ -72,14 +72,55 @@ class ImageAugmentation(nn.Module):
         return ((x - mean) * contrast + mean).clamp(0.0, 1.0)
 
 
+class Float32GroupNorm(nn.GroupNorm):
+    """GroupNorm computed in float32 whatever autocast does (as CUDA's autocast already runs it).
+
+    Under CPU bf16 autocast torch computes it in bfloat16, and its backward there is a slow path: a
+    third of the default CNN's training step. float32 statistics are also the more exact ones.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x.float())
+
+
 def group_norm(channels: int) -> nn.GroupNorm:
     groups = next(g for g in (8, 4, 2, 1) if channels % g == 0)
-    return nn.GroupNorm(groups, channels)
+    return Float32GroupNorm(groups, channels)
 
 
-# Mish is the default (VisionConfig.activation says why); on this CPU a training step of the default
-# CNN takes 178 ms with it against 100 ms with ReLU (batch 64 at 64 px, 1 thread)
-ACTIVATIONS = {"mish": nn.Mish, "relu": nn.ReLU, "silu": nn.SiLU}
+class _MishFunction(torch.autograd.Function):
+    """x * tanh(softplus(x)) in float32, with tanh(softplus(x)) = n / (n + 2), n = e^x (e^x + 2),
+    and its derivative t + x (1 - t^2) sigmoid(x) written out: on CPU this is faster than torch's
+    own mish, whose float32 and bf16 backward are slow paths (benchmarks/vision_speed.py)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        x = x.float()
+        e = torch.exp(x.clamp(max=20.0))   # above 20, t is 1 in float32
+        n = e * (e + 2.0)
+        t = n / (n + 2.0)
+        ctx.save_for_backward(x, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        x, t = ctx.saved_tensors
+        return grad * (t + x * (1.0 - t * t) * torch.sigmoid(x))
+
+
+class Mish(nn.Module):
+    """The same function as nn.Mish, always in float32. The written-out form is for CPU training;
+    without a gradient (acting) and on CUDA torch's fused kernel is the faster one."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.is_cuda or not (torch.is_grad_enabled() and x.requires_grad):
+            return F.mish(x.float())
+        return _MishFunction.apply(x)
+
+
+# Mish is the default (VisionConfig.activation says why). A training step of the default CNN under
+# bf16 autocast, batch 64 at 64 px, 1 thread: see benchmarks/vision_speed.py for each activation
+ACTIVATIONS = {"mish": Mish, "relu": nn.ReLU, "silu": nn.SiLU}
 
 
 class ConvStage(nn.Module):
