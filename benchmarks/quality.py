@@ -26,6 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from arpctl.ablate.cells import BUDGETS
 from arpctl.cli import main as _arpctl_main
 
 # the dev tasks: three Easy, one Medium, one Hard (REFERENCE.md's groups)
@@ -143,10 +144,12 @@ def main() -> None:
     p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="collect the training demos with this action noise (collect --action-noise) [0]")
-    p.add_argument("--tokenizer-epochs", type=int, default=100)
-    p.add_argument("--policy-epochs", type=int, default=300)
-    p.add_argument("--eval-every", type=int, default=30, help="10 evaluations over the 300 epochs")
-    p.add_argument("--eval-episodes", type=int, default=20)
+    paper = BUDGETS["paper"]   # train's defaults, as `ablate --budget paper` runs them
+    p.add_argument("--tokenizer-epochs", type=int, default=paper["tokenizer_epochs"])
+    p.add_argument("--policy-epochs", type=int, default=paper["policy_epochs"])
+    p.add_argument("--eval-every", type=int, default=paper["eval_every"],
+                   help=f"10 evaluations over the {paper['policy_epochs']} epochs [{paper['eval_every']}]")
+    p.add_argument("--eval-episodes", type=int, default=paper["eval_episodes"])
     p.add_argument("--work", help="folder for data and runs [a temporary folder]")
     p.add_argument("--progress", action="store_true", help="show the training progress bars")
     p.add_argument("extra", nargs="*", help="extra `arpctl train` flags (after --)")

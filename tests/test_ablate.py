@@ -169,3 +169,12 @@ def test_an_unknown_baseline_is_a_usage_error(spec, tmp_path, capsys):
     assert "--baseline: unknown baseline 'dagger' (expected one of bc)" in capsys.readouterr().err
     assert not out.exists()  # refused before anything was collected or written
     assert main(["ablate", "table", str(out), "--baseline", "bc"]) == 2
+
+
+def test_the_paper_budget_is_trains_default_budget():
+    from arpctl.ablate.cells import BUDGETS, PAPER_EVALUATIONS
+    from arpctl.config import TrainConfig
+    paper, defaults = BUDGETS["paper"], TrainConfig()
+    assert (paper["tokenizer_epochs"], paper["policy_epochs"], paper["eval_episodes"]) == \
+        (defaults.tokenizer_epochs, defaults.policy_epochs, defaults.eval_episodes)
+    assert paper["policy_epochs"] // paper["eval_every"] == PAPER_EVALUATIONS

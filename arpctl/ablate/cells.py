@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from arpctl.ablate.specs import BASELINES, AblationSpec, load_spec
+from arpctl.config import TrainConfig
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.fsutil import atomic_write_json, read_json
 from arpctl.util.progress import Progress
@@ -33,11 +34,16 @@ log = logging.getLogger("arpctl")
 MANIFEST = "ablation.json"
 OFFLINE = "offline.json"
 
-# Training budgets (epochs) and the evaluation protocol. "paper": train's default budget, 20 episodes
-# per evaluation, 10 evaluations over training, top-5 score. "small": minutes per cell on a laptop CPU.
+# Training budgets (epochs) and the evaluation protocol. "paper": train's default budget (read from
+# TrainConfig, so it follows a change of the defaults), its 20 episodes per evaluation, 10 evaluations
+# over Stage II, top-5 score. "small": minutes per cell on a laptop CPU.
+PAPER_EVALUATIONS = 10
+_DEFAULTS = TrainConfig()
 BUDGETS = {
     "small": {"tokenizer_epochs": 40, "policy_epochs": 40, "eval_every": 10, "eval_episodes": 10},
-    "paper": {"tokenizer_epochs": 100, "policy_epochs": 300, "eval_every": 30, "eval_episodes": 20},
+    "paper": {"tokenizer_epochs": _DEFAULTS.tokenizer_epochs, "policy_epochs": _DEFAULTS.policy_epochs,
+              "eval_every": max(_DEFAULTS.policy_epochs // PAPER_EVALUATIONS, 1),
+              "eval_episodes": _DEFAULTS.eval_episodes},
 }
 # Stage I options: cells agreeing on all of these (and on the seed) can share one tokenizer
 STAGE_ONE_FLAGS = ("--preset", "--quantizer", "--fsq-levels", "--vq-codebook-size", "--vq-commitment", "--lfq-bits",
