@@ -224,6 +224,12 @@ class HeadConfig:
     # the fraction of those base tokens replaced by a neighbouring code (Quantizer.near_miss), so the
     # head also learns to correct the near-miss tokens the prior predicts on unseen observations
     token_noise: float = 0.0
+    # How the head's loss weighs against the prior's. "chunk", the paper's: both are sums over a chunk
+    # (cross-entropy over its N tokens, squared error over its H x d actions; Eq. L_prior, Alg. 1),
+    # computed as mean CE + lambda * (H * d / N) * mean squared error, so the learning rate and the
+    # clipping see the per-token scale. "mean" (0.1.0): both per element, which gave the head 1/16
+    # of the paper's weight (H=32, d=4, N=8) and left the shared encoder trained by the tokens alone.
+    reduction: str = "chunk"          # chunk | mean
 
     SECTION: ClassVar[str] = "head"
     RANGES: ClassVar[dict] = {
@@ -231,7 +237,7 @@ class HeadConfig:
         "irh_steps": POSITIVE, "rho_fix": FRACTION, "sigma": ABOVE_ZERO, "step_weights": Choice(("uniform", "mip")),
         "ddpm_train_steps": POSITIVE, "ddpm_infer_steps": POSITIVE, "flow_steps": POSITIVE,
         "lambda_k": Range(0.0), "lambda_t0": Range(), "base": Choice(("teacher", "generated", "mixed")),
-        "token_noise": FRACTION,
+        "token_noise": FRACTION, "reduction": Choice(("chunk", "mean")),
     }
 
     def validate(self) -> None:
@@ -239,6 +245,11 @@ class HeadConfig:
         if self.ddpm_infer_steps > self.ddpm_train_steps:
             raise ConfigError("head.ddpm_infer_steps", f"expected at most head.ddpm_train_steps "
                                                        f"({self.ddpm_train_steps}), got {self.ddpm_infer_steps}")
+
+    @staticmethod
+    def upgrade(data: dict) -> dict:
+        """A config written before `reduction` existed trained with per-element means: it resumes so."""
+        return data if "reduction" in data else {**data, "reduction": "mean"}
 
 
 PRECISIONS = ("auto", "bf16", "fp16", "fp32")
@@ -400,7 +411,7 @@ FLAGS = {
     "head": ("head", "name"), "irh_steps": ("head", "irh_steps"), "rho_fix": ("head", "rho_fix"),
     "ddpm_steps": ("head", "ddpm_infer_steps"), "flow_steps": ("head", "flow_steps"),
     "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"), "head_base": ("head", "base"),
-    "token_noise": ("head", "token_noise"),
+    "token_noise": ("head", "token_noise"), "refine_reduction": ("head", "reduction"),
     "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),

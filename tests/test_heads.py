@@ -204,3 +204,34 @@ def test_ddpm_rejects_more_inference_than_train_steps_and_records_the_residual_r
     head.train().loss(cond, base, residual)
     torch.testing.assert_close(head.residual_bound, residual.abs().amax(dim=(0, 1)))
     assert "residual_bound" in head.state_dict()  # saved with the checkpoint
+
+
+@pytest.mark.parametrize("reduction, scale", [("chunk", 8 * 3 / 2), ("mean", 1.0)])
+def test_the_heads_loss_weighs_as_the_papers_chunk_sums(reduction, scale):
+    """L = CE + lambda * refine, both summed over a chunk (the paper): per-element means times H*d/N."""
+    from arpctl.config import RunConfig
+    from arpctl.data.meta import DatasetMeta
+    from arpctl.models.policy import ARPPolicy, SkillModel
+
+    cfg = RunConfig()
+    cfg.align.weight = 0.0
+    cfg.tokenizer.horizon, cfg.tokenizer.downsample, cfg.tokenizer.width = 8, 4, 16   # N = 2 tokens
+    cfg.tokenizer.conv_kernels, cfg.tokenizer.conv_strides = (3, 3), (2, 2)
+    cfg.prior.dim, cfg.prior.layers, cfg.head.hidden = 16, 1, 16
+    cfg.head.reduction = reduction
+    meta = DatasetMeta(action_dim=3, state_dim=2, cameras=[], image_shape=[0, 0], tasks=["t"], fps=10.0,
+                       action_low=[-1.0] * 3, action_high=[1.0] * 3, state_mean=[0.0, 0.0], state_std=[1.0, 1.0])
+    torch.manual_seed(0)
+    policy = ARPPolicy(cfg, meta, SkillModel(cfg, meta))
+    batch = {"images": {}, "states": torch.randn(4, 1, 2), "actions": torch.rand(4, 8, 3) * 2 - 1,
+             "action_is_pad": torch.zeros(4, 8, dtype=torch.bool), "task_index": torch.zeros(4, dtype=torch.long)}
+    loss, logs = policy.loss(batch, refine_weight=0.5)
+    assert logs["refine_loss"] > 0
+    assert loss.item() == pytest.approx(logs["prior_ce"] + 0.5 * scale * logs["refine_loss"], rel=1e-5)
+
+
+def test_a_config_written_before_the_reduction_option_keeps_per_element_means():
+    from arpctl.config import HeadConfig
+    assert HeadConfig.upgrade({"name": "irh"})["reduction"] == "mean"
+    assert HeadConfig.upgrade({"name": "irh", "reduction": "chunk"})["reduction"] == "chunk"
+    assert HeadConfig().reduction == "chunk"

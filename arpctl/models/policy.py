@@ -161,6 +161,9 @@ class ARPPolicy(nn.Module):
         self.prior = SkillPrior(self.tokenizer.codebook_size, self.tokenizer.num_tokens, dim,
                                 cfg.prior.layers, cfg.prior.heads, n_ctx, dropout=cfg.prior.dropout)
         self.head = build_head(cfg.head.name, dim, cfg.tokenizer.horizon, meta.action_dim, cfg.head)
+        # the head's loss is a mean over the chunk's H x d elements, the prior's over its N tokens
+        self.refine_scale = (cfg.tokenizer.horizon * meta.action_dim / self.tokenizer.num_tokens
+                             if cfg.head.reduction == "chunk" else 1.0)
 
     @property
     def samples_actions(self) -> bool:
@@ -210,7 +213,7 @@ class ARPPolicy(nn.Module):
             base = self._decode(self._noisy(self._base_tokens(context, predicted)), batch)
         residual = actions - base
         refine, head_logs = self.head.loss(cond.float(), base, residual)
-        loss = ce + refine_weight * refine
+        loss = ce + refine_weight * self.refine_scale * refine
         logs = {"prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
                 "refine_loss": float(refine.detach()), "base_l1": masked_l1(base, actions, batch["action_is_pad"]).item(),
                 **{f"head_{k}": v for k, v in head_logs.items()}}
