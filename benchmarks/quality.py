@@ -26,8 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from arpctl.ablate.cells import BUDGETS
+from arpctl.ablate.cells import BUDGETS, PAPER_EVALUATIONS
 from arpctl.cli import main as _arpctl_main
+from arpctl.util.jsonl import read_jsonl
 
 # the dev tasks: three Easy, one Medium, one Hard (REFERENCE.md's groups)
 TASKS = ["reach-v3", "drawer-open-v3", "button-press-topdown-v3", "sweep-into-v3", "assembly-v3"]
@@ -83,7 +84,7 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
                    "--no-plot", *(["--no-progress"] if not args.progress else []), *args.extra])
     if code:
         raise SystemExit(f"train {policy} {task} seed {seed} failed ({code})")
-    evals = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
+    evals = read_jsonl(run / "eval.jsonl")
     rates = [e["success_rate"] for e in evals]
     seconds = time.monotonic() - start
     heldout = {}
@@ -101,7 +102,7 @@ def profile(run: Path, seconds: float) -> dict:
     """Where a cell's wall time went: each stage's training epochs, and the rest (mostly evaluation).
 
     Epochs copied from the run a `-- --tokenizer-from` names (`copied_from`) took none of it."""
-    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    records = read_jsonl(run / "metrics.jsonl")
     stages = {stage: round(sum(r["time_s"] for r in records if r.get("stage") == stage and "copied_from" not in r), 1)
               for stage in ("tokenizer", "policy")}
     return {"stage1_train": stages["tokenizer"], "stage2_train": stages["policy"],
@@ -148,7 +149,8 @@ def main() -> None:
     p.add_argument("--tokenizer-epochs", type=int, default=paper["tokenizer_epochs"])
     p.add_argument("--policy-epochs", type=int, default=paper["policy_epochs"])
     p.add_argument("--eval-every", type=int, default=paper["eval_every"],
-                   help=f"10 evaluations over the {paper['policy_epochs']} epochs [{paper['eval_every']}]")
+                   help=f"{PAPER_EVALUATIONS} evaluations over the {paper['policy_epochs']} epochs "
+                        f"[{paper['eval_every']}]")
     p.add_argument("--eval-episodes", type=int, default=paper["eval_episodes"])
     p.add_argument("--work", help="folder for data and runs [a temporary folder]")
     p.add_argument("--progress", action="store_true", help="show the training progress bars")

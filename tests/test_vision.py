@@ -156,8 +156,6 @@ def test_mish_is_torchs_mish_in_value_and_gradient():
     assert ours.dtype == torch.float32
     torch.testing.assert_close(ours.double(), reference.detach(), rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(ours_grad, x.grad, rtol=1e-5, atol=1e-6)
-    with torch.no_grad():   # acting takes torch's kernel: the same values
-        torch.testing.assert_close(Mish()(x), ours.detach())
 
 
 def test_groupnorm_and_mish_compute_in_float32_under_bf16_autocast():
@@ -167,8 +165,10 @@ def test_groupnorm_and_mish_compute_in_float32_under_bf16_autocast():
     stock.load_state_dict(norm.state_dict())          # same parameters: old checkpoints load
     x = torch.randn(2, 8, 5, 5).bfloat16().requires_grad_(True)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        y = Mish()(norm(x))
-    assert y.dtype == torch.float32
+        normed = norm(x)
+        y = Mish()(normed)
+        assert stock(x).dtype == torch.bfloat16        # what torch's own layer does under autocast
+    assert normed.dtype == torch.float32 and y.dtype == torch.float32
     torch.testing.assert_close(norm(x), stock(x.float()))
     y.sum().backward()
     assert x.grad is not None and x.grad.dtype == torch.bfloat16

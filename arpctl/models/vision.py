@@ -75,8 +75,9 @@ class ImageAugmentation(nn.Module):
 class Float32GroupNorm(nn.GroupNorm):
     """GroupNorm computed in float32 whatever autocast does (as CUDA's autocast already runs it).
 
-    Under CPU bf16 autocast torch computes it in bfloat16, and its backward there is a slow path: a
-    third of the default CNN's training step. float32 statistics are also the more exact ones.
+    Under CPU bf16 autocast torch computes it in bfloat16, and its backward there is a slow path (about
+    a third of the default CNN's training step in a one-off profile). float32 statistics are also the
+    more exact ones.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -88,34 +89,12 @@ def group_norm(channels: int) -> nn.GroupNorm:
     return Float32GroupNorm(groups, channels)
 
 
-class _MishFunction(torch.autograd.Function):
-    """x * tanh(softplus(x)) in float32, with tanh(softplus(x)) = n / (n + 2), n = e^x (e^x + 2),
-    and its derivative t + x (1 - t^2) sigmoid(x) written out: on CPU this is faster than torch's
-    own mish, whose float32 and bf16 backward are slow paths (benchmarks/vision_speed.py)."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        x = x.float()
-        e = torch.exp(x.clamp(max=20.0))   # above 20, t is 1 in float32
-        n = e * (e + 2.0)
-        t = n / (n + 2.0)
-        ctx.save_for_backward(x, t)
-        return x * t
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        x, t = ctx.saved_tensors
-        return grad * (t + x * (1.0 - t * t) * torch.sigmoid(x))
-
-
 class Mish(nn.Module):
-    """The same function as nn.Mish, always in float32. The written-out form is for CPU training;
-    without a gradient (acting) and on CUDA torch's fused kernel is the faster one."""
+    """nn.Mish computed in float32 whatever autocast does: torch's bf16 mish backward is a slow path
+    on the CPU. (A hand-written float32 Mish with its derivative was at most 5% faster still: not kept.)"""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.is_cuda or not (torch.is_grad_enabled() and x.requires_grad):
-            return F.mish(x.float())
-        return _MishFunction.apply(x)
+        return F.mish(x.float())
 
 
 # Mish is the default (VisionConfig.activation says why). A training step of the default CNN under
