@@ -53,6 +53,24 @@ def test_frames_are_metaworld_frames_turned_upright():
         assert np.abs(ours - wrong).mean() > 2 * np.abs(ours - ref[::-1, ::-1]).mean()
 
 
+@pytest.mark.parametrize("task", ["drawer-open-v3", "reach-v3"])
+def test_first_frame_and_obs_show_this_layout(task):
+    # Meta-World moves the drawer / reach's goal marker in the model after its last mj_forward: the
+    # first frame must not show the previous episode's layout.
+    import mujoco
+
+    with MetaWorldEnv(task, seed=0, image_size=64) as env:
+        env.reset(seed=1)
+        first = env.reset(seed=2)
+        mujoco.mj_forward(env._env.model, env._env.data)
+        settled = env.render()["corner2"]
+        np.testing.assert_array_equal(first["images"]["corner2"], settled)
+        np.testing.assert_allclose(first["raw"][:18], env._env._get_curr_obs_combined_no_goal())
+        np.testing.assert_array_equal(first["raw"][18:36], first["raw"][:18])
+        # the layout differs from the previous episode's, or the check above proves nothing
+        assert not np.array_equal(env.reset(seed=1)["images"]["corner2"], settled)
+
+
 def test_two_envs_and_an_env_after_close_render_correctly():
     a = MetaWorldEnv("button-press-topdown-v3", seed=0, image_size=64)
     b = MetaWorldEnv("button-press-topdown-v3", seed=0, image_size=64)

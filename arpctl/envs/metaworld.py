@@ -172,7 +172,15 @@ class MetaWorldEnv:
         if seed is not None or not self._seeded:
             self._env.seed(self._seed if seed is None else int(seed))
             self._seeded = True
-        raw, _ = self._env.reset()
+        self._env.reset()
+        # Meta-World's reset_model moves bodies and sites in the model (a drawer, a window, reach's
+        # goal marker) after its last mj_forward: without one, the first frame (and the objects'
+        # part of the first raw obs) still shows the previous layout on 30 of the 50 tasks.
+        import mujoco
+
+        mujoco.mj_forward(self._env.model, self._env.data)
+        raw = self._env._get_obs()
+        raw[18:36] = raw[:18]  # as Meta-World's own reset: the "previous frame" is this one
         self._steps = 0
         obs = self._obs(raw)
         for camera, image in obs["images"].items():
