@@ -143,8 +143,10 @@ def decode_episodes(recipe: Recipe, bag: Path, reader: Bag, plans, state_vec, ac
         yielded[ep] += int(keep.sum())
         if not keep.any() and not (last and yielded[ep]):
             return None  # nothing left of this part; an episode that kept frames still gets its end
-        return Episode(actions=held["action"][keep], states=held["state"][keep],
-                       images={name: held[name][keep] for name in cameras}, task=recipe.task,
+        # a mask that keeps every row would copy the part's frames (tens of MB) for nothing
+        rows = slice(None) if keep.all() else keep
+        return Episode(actions=held["action"][rows], states=held["state"][rows],
+                       images={name: held[name][rows] for name in cameras}, task=recipe.task,
                        action_names=action_vec.names, state_names=state_vec.names,
                        source=str(bag) if len(plans) == 1 else f"{bag}#{ep}", continued=not last)
 
