@@ -325,3 +325,25 @@ def test_offline_metrics_weigh_each_batch_by_its_size():
     ids = np.arange(5)   # batches of 4 and 1: the per-sample mean is 2, the mean of batch means 2.75
     logs = evaluate_in_batches(lambda b: {"value": b["value"].mean().item()}, Samples(), ids, 4)
     assert logs["value"] == pytest.approx(2.0)
+
+
+def test_a_metaworld_dataset_collected_before_the_settled_reset_is_named(demos, tmp_path, caplog):
+    import logging
+    import shutil
+
+    from arpctl.data.lerobot import PROVENANCE_PATH
+    from arpctl.sources.metaworld import SETTLED_RESET
+
+    one_stage = ("--stage", "tokenizer", "--tokenizer-epochs", "1", "--steps-per-epoch", "1")
+    assert json.loads((demos / PROVENANCE_PATH).read_text())[SETTLED_RESET] is True
+    with caplog.at_level(logging.WARNING, logger="arpctl"):
+        assert train(demos, tmp_path / "now", *one_stage) == 0
+    assert "collect it again" not in caplog.text
+    old = tmp_path / "old"
+    shutil.copytree(demos, old)
+    provenance = json.loads((old / PROVENANCE_PATH).read_text())
+    del provenance[SETTLED_RESET]
+    (old / PROVENANCE_PATH).write_text(json.dumps(provenance))
+    with caplog.at_level(logging.WARNING, logger="arpctl"):
+        assert train(old, tmp_path / "then", *one_stage) == 0
+    assert f"{old}: collected before" in caplog.text and "collect it again" in caplog.text

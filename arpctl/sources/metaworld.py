@@ -7,6 +7,7 @@ expert never succeeds within max_steps are dropped; the collector tries the next
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import time
@@ -23,6 +24,9 @@ from arpctl.util.options import check_at_least
 log = logging.getLogger("arpctl")
 
 EXTRA_STEPS = 10
+# In a collected dataset's provenance: its first frames show each episode's own layout (MetaWorldEnv.reset
+# settles Meta-World's reset). Datasets without it were collected before, with the previous layout's.
+SETTLED_RESET = "settled_reset"
 ROBOT_TYPE = "sawyer"
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper",
@@ -168,6 +172,7 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
             "failed_seeds": record.failed,
             "experts": {t: type(expert_policy(t)).__name__ for t in tasks},
             "metaworld_version": _metaworld_version(),
+            SETTLED_RESET: True,
         }
         fps = round(1.0 / _control_dt(tasks[0]), 6)
         summary = write_dataset(demos, out, fps=fps, robot_type=ROBOT_TYPE,
@@ -199,3 +204,17 @@ def _metaworld_version() -> str:
         return version("metaworld")
     except PackageNotFoundError:
         return "unknown"
+
+
+def has_stale_first_frames(dataset: str | os.PathLike) -> bool:
+    """A dataset arpctl collected on Meta-World before MetaWorldEnv.reset settled the layout: the first
+    frame of each episode after the first shows the previous episode's drawer, goal, window..."""
+    from pathlib import Path
+
+    from arpctl.data.lerobot import PROVENANCE_PATH
+
+    try:
+        doc = json.loads((Path(dataset) / PROVENANCE_PATH).read_text())
+    except (OSError, ValueError):
+        return False  # not collected by arpctl (or unreadable: the reader says so)
+    return isinstance(doc, dict) and doc.get("source") == "metaworld" and not doc.get(SETTLED_RESET)

@@ -57,6 +57,14 @@ def _open_dataset(cfg: RunConfig):
     return ChunkDataset(cfg.dataset, horizon=cfg.tokenizer.horizon, history=cfg.train.history)
 
 
+def _warn_stale_dataset(cfg: RunConfig) -> None:
+    from arpctl.sources.metaworld import has_stale_first_frames
+
+    if has_stale_first_frames(cfg.dataset):
+        log.warning("%s: collected before arpctl showed each episode's own layout in its first frame (the "
+                    "previous episode's drawer or goal is drawn there); collect it again (CHANGELOG)", cfg.dataset)
+
+
 def _check_data(cfg: RunConfig, meta) -> None:
     if not meta.cameras and (cfg.align.weight > 0 or cfg.tokenizer.decoder == "obs-cond"):
         raise UsageError(f"{cfg.dataset}: the dataset has no camera images, but "
@@ -209,6 +217,8 @@ def _train(args, cfg: RunConfig, run_dir: Path, runtime, make_evaluator: Evaluat
     meta = DatasetMeta.from_dataset(ds)
     _check_data(cfg, meta)
     _check_models_build(cfg, meta)
+    if ranks.main:
+        _warn_stale_dataset(cfg)
     progress = not args.no_progress and ranks.main
 
     def check_sources():
