@@ -13,6 +13,7 @@ import os
 import time
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -209,8 +210,6 @@ def _metaworld_version() -> str:
 def has_stale_first_frames(dataset: str | os.PathLike) -> bool:
     """A dataset arpctl collected on Meta-World before MetaWorldEnv.reset settled the layout: the first
     frame of each episode after the first shows the previous episode's drawer, goal, window..."""
-    from pathlib import Path
-
     from arpctl.data.lerobot import PROVENANCE_PATH
 
     try:
