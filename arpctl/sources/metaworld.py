@@ -7,7 +7,6 @@ expert never succeeds within max_steps are dropped; the collector tries the next
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -20,6 +19,7 @@ import numpy as np
 
 from arpctl.data.episode import Episode
 from arpctl.util.errors import ArpctlError, UsageError
+from arpctl.util.fsutil import read_json
 from arpctl.util.options import check_at_least
 
 log = logging.getLogger("arpctl")
@@ -213,7 +213,7 @@ def has_stale_first_frames(dataset: str | os.PathLike) -> bool:
     from arpctl.data.lerobot import PROVENANCE_PATH
 
     try:
-        doc = json.loads((Path(dataset) / PROVENANCE_PATH).read_text())
-    except (OSError, ValueError):
+        doc = read_json(Path(dataset) / PROVENANCE_PATH)
+    except ArpctlError:
         return False  # not collected by arpctl (or unreadable: the reader says so)
     return isinstance(doc, dict) and doc.get("source") == "metaworld" and not doc.get(SETTLED_RESET)
