@@ -18,9 +18,11 @@ from arpctl.util.errors import DataError
 # Dataset frames are stored losslessly: H.264 in RGB (libx264rgb, qp 0, High 4:4:4 Predictive). A
 # 4:2:0 encode at crf 20 turned reach's 1-2 pixel red goal at 64 px into grey, so training frames
 # lacked what the policy sees at evaluation. lerobot 0.6.1 decodes this exactly (torchcodec and pyav).
+# Preset ultrafast (CAVLC, the least analysis): against veryfast, 3-5x faster to encode and 1.5-2x
+# to decode, for files ~30% larger (Meta-World 64 px: 4.1 against 3.2 KB a frame; measured).
 # Rollout videos are for people: ordinary 4:2:0 H.264, a tenth of the size.
 LOSSLESS = {"codec": "libx264rgb", "pix_fmt": "rgb24", "stored_pix_fmt": "gbrp",
-            "options": {"qp": "0", "g": "2", "preset": "veryfast", "bf": "0"}}
+            "options": {"qp": "0", "g": "2", "preset": "ultrafast", "bf": "0"}}
 # Small GOP: random access (LeRobot decodes a few frames per sample) stays cheap.
 VIEWING = {"codec": "libx264", "pix_fmt": "yuv420p", "stored_pix_fmt": "yuv420p",
            "options": {"crf": "20", "g": "2", "preset": "veryfast", "bf": "0"}}
