@@ -164,6 +164,26 @@ def test_write_video_pads_odd_sizes_and_is_atomic(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["clip.mp4"]
 
 
+def test_video_encoding_runs_behind_the_writer_and_its_errors_surface(tmp_path):
+    """A part is encoded in the background: its error is raised by the next write, and close waits
+    for the encoder, so the file holds every frame written."""
+    from arpctl.data.video import VideoWriter, decode_video
+
+    frames = make_episode(5, size=16).images["corner2"]
+    writer = VideoWriter(tmp_path / "bad.mp4", 20, width=16, height=16)
+    writer.write(np.zeros((2, 16, 16, 4), np.uint8))   # four channels: the encoder thread fails
+    with pytest.raises(ValueError, match="shape"):
+        writer.write(frames)
+    writer.abort()
+    writer = VideoWriter(tmp_path / "good.mp4", 20, width=16, height=16)
+    for t in range(5):
+        writer.write(frames[t:t + 1])
+    writer.close()
+    decoded = []
+    decode_video(tmp_path / "good.mp4", 20, lambda t, rgb: decoded.append(rgb))
+    np.testing.assert_array_equal(np.stack(decoded), frames)
+
+
 def test_episodes_are_streamed_not_kept(tmp_path):
     import gc
     import weakref

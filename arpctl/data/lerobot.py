@@ -160,7 +160,7 @@ class _Writer:
             self.data_file = _next_file(*self.data_file)
         row = {}
         for key, video in self.videos.items():
-            if video.frames and video.path.stat().st_size >= self.video_mb * 1e6:
+            if video.frames and video.size_bytes() >= self.video_mb * 1e6:
                 self.video_info[key] = video.close()
                 self.video_file[key] = _next_file(*self.video_file[key])
                 self.videos[key] = self._video(key, video.width, video.height)

@@ -7,6 +7,7 @@ by its timestamp, as LeRobot's own decoder does.
 from __future__ import annotations
 
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from fractions import Fraction
 from pathlib import Path
 from typing import Callable
@@ -33,7 +34,12 @@ def _rate(fps: float) -> Fraction:
 
 
 class VideoWriter:
-    """Append RGB frames to one mp4; `close()` returns LeRobot's `info` block for the feature."""
+    """Append RGB frames to one mp4; `close()` returns LeRobot's `info` block for the feature.
+
+    Each `write` is encoded in a background thread (libx264 releases the GIL), so it overlaps what
+    the caller does next, such as reading and decoding the next part of a bag; one part at most is
+    in flight, so memory grows by one part. The caller must not change an array after writing it.
+    """
 
     def __init__(self, path: str | os.PathLike, fps: float, width: int, height: int, lossless: bool = True):
         import av  # heavy; only when writing
@@ -51,16 +57,35 @@ class VideoWriter:
                                                   options=self.encoding["options"])
         self._stream.width, self._stream.height = width, height
         self._stream.pix_fmt = self.encoding["pix_fmt"]
+        self._encoder = ThreadPoolExecutor(1, thread_name_prefix="arpctl-encode")
+        self._in_flight: Future | None = None
 
     def write(self, frames: np.ndarray) -> None:
-        """`frames (T, height, width, 3) uint8`."""
+        """`frames (T, height, width, 3) uint8`; an error from encoding the previous part is raised here."""
+        self.flush()
+        self.frames += len(frames)
+        self._in_flight = self._encoder.submit(self._encode, frames)
+
+    def flush(self) -> None:
+        """Wait until every frame written so far is encoded (raising what encoding raised)."""
+        in_flight, self._in_flight = self._in_flight, None
+        if in_flight is not None:
+            in_flight.result()
+
+    def size_bytes(self) -> int:
+        """The file's size once what is written so far is encoded: the same whatever the thread timing."""
+        self.flush()
+        return self.path.stat().st_size
+
+    def _encode(self, frames: np.ndarray) -> None:
         for image in frames:
             frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
-            self.frames += 1
             for packet in self._stream.encode(frame):
                 self._container.mux(packet)
 
     def close(self) -> dict:
+        self.flush()
+        self._encoder.shutdown()
         for packet in self._stream.encode():
             self._container.mux(packet)
         self._container.close()
@@ -76,6 +101,11 @@ class VideoWriter:
         }
 
     def abort(self) -> None:
+        try:
+            self.flush()
+        except Exception:  # noqa: BLE001 - already failing; the folder is removed anyway
+            pass
+        self._encoder.shutdown()
         try:
             self._container.close()
         except Exception:  # noqa: BLE001 - already failing; the folder is removed anyway
