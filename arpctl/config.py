@@ -264,8 +264,10 @@ class TrainConfig:
     # 20; Stage II at lr 1e-3 for 100 epochs refines, 3e-4 for 30 did not). Stage II at 300 epochs
     # (~3,300 steps) against 100, same tokenizers, seed 0: ARP 95% against 82% on button-press-topdown,
     # the plain BC baseline 81% against 73% (and 86% against 79% on drawer-open); every held-out
-    # action error fell, on both seeds measured (CHANGELOG; BC gained the most)
-    tokenizer_epochs: int = 100
+    # action error fell, on both seeds measured (CHANGELOG; BC gained the most). Stage I at 300
+    # epochs against 100 (8-14 steps an epoch; its reconstruction was still falling fast at 100):
+    # assembly 29% / 42% against 18% / 34% (seeds 0 / 1), sweep-into 8% against 4% (CHANGELOG)
+    tokenizer_epochs: int = 300
     policy_epochs: int = 300
     # Stage I at 1e-3 saturated FSQ's tanh within the first epoch on reach-v3: every chunk one code
     # (perplexity 1.0, reconstruction no better than the mean action). 3e-4: perplexity 13, L1 0.032;

@@ -58,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s1.add_argument("--align-temperature", type=float, help="tau [0.1]")
     s1.add_argument("--horizon", type=int, help="actions per chunk H [32]")
     s1.add_argument("--downsample", type=int, help="actions per token [4]")
-    s1.add_argument("--tokenizer-epochs", type=int, help="[100]")
+    s1.add_argument("--tokenizer-epochs", type=int, help="[300]")
     s1.add_argument("--lr", type=float, help="Stage I learning rate [1e-4]")
 
     s2 = p.add_argument_group("Stage II (prior and refinement head)")
