@@ -75,3 +75,35 @@ def test_corrupt_weights_are_a_clear_error(tmp_path):
     (tmp_path / "stage" / "model.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(ArpctlError, match="model.safetensors"):
         load_stage(tmp_path / "stage", model, None)
+
+
+def _steps(model, opt, inputs):
+    for x in inputs:
+        opt.zero_grad()
+        model(x).pow(2).mean().backward()
+        opt.step()
+
+
+def test_the_fused_adamw_steps_as_torchs_default_and_resumes_its_checkpoints(tmp_path):
+    from arpctl.train.optimizer import adamw
+
+    inputs = [torch.randn(5, 4, generator=torch.Generator().manual_seed(i)) for i in range(6)]
+    model, opt = _model_and_opt()
+    fused_model, _ = _model_and_opt()
+    fused = adamw(fused_model.parameters(), 1e-2, 1e-2, torch.device("cpu"))
+    default = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=1e-2)
+    assert fused.defaults["fused"] is True and not default.defaults["fused"]
+    fused_model.load_state_dict(model.state_dict())
+    _steps(model, default, inputs[:3])
+    _steps(fused_model, fused, inputs[:3])
+    for a, b in zip(model.parameters(), fused_model.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # a checkpoint of the default optimiser (runs before the fused one) resumes under the fused one
+    save_stage(tmp_path / "stage", model, default, {"epoch": 3, "step": 3, "done": False})
+    resumed_model, _ = _model_and_opt(seed=1)
+    resumed = adamw(resumed_model.parameters(), 1e-2, 1e-2, torch.device("cpu"))
+    load_stage(tmp_path / "stage", resumed_model, resumed)
+    _steps(model, default, inputs[3:])
+    _steps(resumed_model, resumed, inputs[3:])
+    for a, b in zip(model.parameters(), resumed_model.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

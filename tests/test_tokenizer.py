@@ -129,3 +129,23 @@ def test_bad_shapes_and_configs_are_clear_errors():
         tok.decode_indices(torch.full((2, 4), tok.codebook_size))
     with pytest.raises(UsageError, match="smaller than its stride"):
         SkillTokenizer(tiny_cfg(conv_kernels=(1, 3, 3)))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_mish_matches_torchs_when_its_gradient_arrives_transposed(dtype):
+    from arpctl.models.layers import Mish
+
+    # the tokenizer's conv block: Mish on (B, T, C), its output transposed back to (B, C, T)
+    x = (torch.randn(6, 8, 16) * 3).to(dtype)
+    upstream = torch.randn(6, 16, 8).to(dtype)
+    grads = []
+    for act in (Mish(), torch.nn.Mish()):
+        leaf = x.clone().requires_grad_()
+        out = act(leaf)
+        (out.transpose(1, 2) * upstream).sum().backward()
+        grads.append((out.detach(), leaf.grad))
+    assert torch.equal(grads[0][0], grads[1][0])
+    tolerance = {"rtol": 1e-5, "atol": 1e-6} if dtype == torch.float32 else {"rtol": 2e-2, "atol": 2e-2}
+    torch.testing.assert_close(grads[0][1], grads[1][1], **tolerance)
+    assert grads[0][1].abs().sum() > 0
+    assert torch.autograd.gradcheck(Mish(), (torch.randn(3, 4, 5, dtype=torch.double, requires_grad=True),))

@@ -25,6 +25,33 @@ def sinusoidal_positions(length: int, dim: int) -> torch.Tensor:
     return table
 
 
+class _MishFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        x = x.contiguous()
+        ctx.save_for_backward(x)
+        return F.mish(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return torch.ops.aten.mish_backward(grad.contiguous(), x)
+
+
+class Mish(nn.Module):
+    """nn.Mish, with its backward given a contiguous gradient.
+
+    Where Mish sits between two transposes (the tokenizer's per-step LayerNorm inside a Conv1d stack)
+    its gradient arrives transposed, and torch's CPU mish backward on mixed strides is a scalar loop:
+    8x slower in bfloat16 at the tokenizer's sizes, about 5% of a Stage I step. Same forward; the
+    backward is the same formula on the vectorised path (last-bit differences)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (torch.is_grad_enabled() and x.requires_grad):
+            return F.mish(x)  # no backward to fix (Stage II's frozen tokenizer, inference)
+        return _MishFunction.apply(x)
+
+
 class KVCache:
     """Keys and values of past positions, one entry per attention layer."""
 

@@ -19,7 +19,7 @@ import torch.nn as nn
 
 from arpctl.config import TokenizerConfig
 from arpctl.util.errors import UsageError
-from arpctl.models.layers import Block, sinusoidal_positions
+from arpctl.models.layers import Block, Mish, sinusoidal_positions
 from arpctl.quantizers import QuantizerOutput, build_quantizer
 
 
@@ -41,7 +41,7 @@ class CausalConvBlock(nn.Module):
         self.pad = nn.ConstantPad1d((kernel - stride, 0), 0.0)
         self.conv = nn.Conv1d(width, width, kernel, stride=stride)
         self.norm = nn.LayerNorm(width)
-        self.act = nn.Mish()
+        self.act = Mish()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, width, T) -> (B, width, T // stride)."""

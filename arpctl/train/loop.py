@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from arpctl.train.checkpoint import load_stage, restore_rng, save_stage, stage_state
+from arpctl.train.optimizer import adamw
 from arpctl.train.devices import to_device
 from arpctl.train.distributed import (average_gradients, barrier, broadcast_buffers, broadcast_parameters,
                                       gather_rng_states, mean_over_ranks)
@@ -118,7 +119,7 @@ class StageTrainer:
         self.ds, self.split, self.epochs, self.lr = ds, split, epochs, lr
         self.progress = progress and self.ranks.main
         self.params = [p for p in model.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(self.params, lr=lr, weight_decay=cfg.train.weight_decay)
+        self.optimizer = adamw(self.params, lr, cfg.train.weight_decay, self.device)
         self.scaler = self.runtime.precision.grad_scaler()
         self.folder = run_dir / stage
         n = len(split.train)

@@ -1,0 +1,15 @@
+"""The optimiser both stages train with: AdamW, fused where torch has a fused kernel for the device."""
+
+from __future__ import annotations
+
+import torch
+
+# torch's fused AdamW updates every parameter in one kernel; the default (foreach) runs a dozen ops
+# over the parameter list. One Stage I optimiser step at the CPU defaults took a third of the time
+# (benchmarks/step_speed.py). The update is the same formula (last-bit differences).
+FUSED_DEVICES = ("cpu", "cuda")
+
+
+def adamw(params, lr: float, weight_decay: float, device: torch.device) -> torch.optim.AdamW:
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay,
+                             fused=True if device.type in FUSED_DEVICES else None)
