@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 # torch's fused AdamW updates every parameter in one kernel; the default (foreach) runs a dozen ops
-# over the parameter list. One Stage I optimiser step at the CPU defaults took a third of the time
-# (benchmarks/step_speed.py). The update is the same formula (last-bit differences).
+# over the parameter list: at the CPU defaults an optimiser step took 3.3 ms instead of 11.8 (Stage I)
+# and 2.5 instead of 8.8 (Stage II; benchmarks/step_speed.py). The same update, to the last bits.
 FUSED_DEVICES = ("cpu", "cuda")
 
 
