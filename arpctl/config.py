@@ -190,18 +190,31 @@ class PriorConfig:
     dim: int = 128                    # QueST: 384
     layers: int = 2                   # QueST: 6
     heads: int = 4                    # QueST: 6
-    dropout: float = 0.1
+    # QueST's 0.1 let the prior learn its 10 demos' tokens by heart (sweep-into: training CE 0.09,
+    # token accuracy 0.97; 0.30 on held-out demos). 0.3, same Stage I, seed and data: sweep-into 27%
+    # against 8%, assembly 57% / 72% against 29% / 42% (seeds 0 / 1), drawer-open 100% as before
+    dropout: float = 0.3
+    # the BC baseline's transformer has the prior's size, and its own dropout: at 0.3 it did not gain (-4,
+    # -11 and 0 points on the same pairs), so the baseline keeps the 0.1 its figures were made with
+    bc_dropout: float = 0.1
     top_k: int = 0                    # 0 = greedy decoding at inference
     temperature: float = 1.0
 
     SECTION: ClassVar[str] = "prior"
     RANGES: ClassVar[dict] = {"dim": POSITIVE, "layers": POSITIVE, "heads": POSITIVE, "dropout": FRACTION,
-                              "top_k": NON_NEGATIVE, "temperature": Range(0.0)}
+                              "bc_dropout": FRACTION, "top_k": NON_NEGATIVE, "temperature": Range(0.0)}
 
     def validate(self) -> None:
         check_section(self)
         if self.dim % self.heads:
             raise ConfigError("prior.heads", f"prior.dim {self.dim} is not divisible by {self.heads} heads")
+
+    @staticmethod
+    def upgrade(data: dict) -> dict:
+        """A config written before `bc_dropout` existed gave BC the prior's dropout: it loads so."""
+        if "bc_dropout" in data or "dropout" not in data:
+            return data
+        return {**data, "bc_dropout": data["dropout"]}
 
 
 @dataclass

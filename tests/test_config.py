@@ -98,3 +98,24 @@ def test_configs_written_before_the_vision_activation_load_as_mish():
     cfg = RunConfig()
     cfg.vision.activation = "relu"
     assert from_dict(RunConfig, to_dict(cfg)).vision.activation == "relu"
+
+
+def test_configs_written_before_bc_dropout_give_bc_the_dropout_it_trained_with():
+    # BC's transformer used prior.dropout until it had its own; an old run must rebuild that network
+    doc = to_dict(RunConfig())
+    del doc["prior"]["bc_dropout"]
+    doc["prior"]["dropout"] = 0.25
+    old = from_dict(RunConfig, doc)
+    assert old.prior.bc_dropout == 0.25 and old.prior.dropout == 0.25
+    assert from_dict(RunConfig, to_dict(RunConfig())).prior.bc_dropout == RunConfig().prior.bc_dropout
+
+
+def test_bc_builds_its_transformer_with_its_own_dropout():
+    from arpctl.data.meta import DatasetMeta
+    from arpctl.models.bc import BCPolicy
+
+    meta = DatasetMeta(action_dim=4, state_dim=2, cameras=["cam"], image_shape=[16, 16], tasks=["t"], fps=10.0,
+                       action_low=[-1.0] * 4, action_high=[1.0] * 4, state_mean=[0.0] * 2, state_std=[1.0] * 2)
+    cfg = RunConfig()
+    cfg.prior.dropout, cfg.prior.bc_dropout = 0.3, 0.05
+    assert {block.attn.dropout for block in BCPolicy(cfg, meta).blocks} == {0.05}
