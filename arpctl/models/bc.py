@@ -31,7 +31,8 @@ class BCPolicy(nn.Module):
         self.task_embedding = nn.Embedding(max(len(meta.tasks), 1), dim)
         self.readout = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
         self.pos = nn.Parameter(torch.randn(1, 2 + self.obs_encoder.n_ctx, dim) * 0.02)
-        self.blocks = nn.ModuleList(Block(dim, cfg.prior.heads, cfg.prior.bc_dropout) for _ in range(cfg.prior.layers))
+        self.blocks = nn.ModuleList(Block(dim, cfg.prior.heads, cfg.prior.bc_dropout)
+                                    for _ in range(cfg.prior.layers))
         self.norm = nn.LayerNorm(dim)
         layers: list[nn.Module] = []
         width = dim
