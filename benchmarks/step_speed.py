@@ -33,6 +33,7 @@ from arpctl.models.layers import Mish  # noqa: E402
 from arpctl.models.policy import SkillModel  # noqa: E402
 from arpctl.train.devices import resolve_precision  # noqa: E402
 from arpctl.train.optimizer import adamw  # noqa: E402
+from train_speed import alternate  # noqa: E402  (benchmarks/ is this script's own folder)
 
 BATCH, IMAGE, STATE_DIM, ACTION_DIM = 64, 64, 8, 4
 
@@ -72,10 +73,9 @@ class Step:
             with_stock_mish(self.model)
         self.model.train()
         self.stage = stage
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        self.params = params
-        self.opt = (torch.optim.AdamW(params, lr=1e-4, weight_decay=1e-4) if before
-                    else adamw(params, 1e-4, 1e-4, torch.device("cpu")))
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = (torch.optim.AdamW(self.params, lr=1e-4, weight_decay=1e-4) if before
+                    else adamw(self.params, 1e-4, 1e-4, torch.device("cpu")))
         self.precision = resolve_precision("auto", torch.device("cpu"))
         self.batch = random_batch(cfg, torch.Generator().manual_seed(1))
         self.times: list[float] = []
@@ -101,13 +101,7 @@ def measure(warmup: int, rounds: int, steps_per_round: int) -> dict:
     out = {}
     for stage in ("stage1", "stage2"):
         runs = {"before": Step(stage, True, cfg, meta), "now": Step(stage, False, cfg, meta)}
-        for run in runs.values():
-            for _ in range(warmup):
-                run(timed=False)
-        for _ in range(rounds):
-            for run in runs.values():
-                for _ in range(steps_per_round):
-                    run()
+        alternate(runs, warmup, rounds, steps_per_round)
         medians = {name: statistics.median(run.times) for name, run in runs.items()}
         # the optimiser's share alone: a few ms, which the whole step's noise here (+-10%) would hide
         optimizer = {name: statistics.median(run.optimizer_times) for name, run in runs.items()}

@@ -76,9 +76,9 @@ class TrainStep:
                 "steps_timed": len(self.times), "final_loss": round(self.loss, 4)}
 
 
-def measure(batch: int, warmup: int, rounds: int, steps_per_round: int) -> dict[str, dict]:
-    # alternating rounds: a neighbour's load on a shared machine hits both precisions alike
-    runs = {"fp32": TrainStep(False, batch), "bf16": TrainStep(True, batch)}
+def alternate(runs: dict, warmup: int, rounds: int, steps_per_round: int) -> None:
+    """Warm each variant up, then time them in alternating rounds (each call `run(timed=...)`): a
+    neighbour's load on a shared machine hits every variant alike."""
     for run in runs.values():
         for _ in range(warmup):
             run(timed=False)
@@ -86,6 +86,11 @@ def measure(batch: int, warmup: int, rounds: int, steps_per_round: int) -> dict[
         for run in runs.values():
             for _ in range(steps_per_round):
                 run()
+
+
+def measure(batch: int, warmup: int, rounds: int, steps_per_round: int) -> dict[str, dict]:
+    runs = {"fp32": TrainStep(False, batch), "bf16": TrainStep(True, batch)}
+    alternate(runs, warmup, rounds, steps_per_round)
     return {name: run.summary() for name, run in runs.items()}
 
 
