@@ -12,14 +12,21 @@ Goals: ARP beats BC on every task, by 10 points on average; the paper's Easy (91
   python benchmarks/quality.py --quick        # one seed, the five dev tasks
   python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 --policies arp
   python benchmarks/quality.py --quick --tasks drawer-open-v3 -- --token-noise 0.2   # a train flag
+  python benchmarks/quality.py --quick --jobs 2 --work W     # two cells at a time, one thread each
+
+With `--work W` a finished cell leaves `W/cell-POLICY-TASK-seedN.json`, and a later run with the same
+W and budget reads it instead of training again, so an interrupted benchmark picks up where it stopped.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import concurrent.futures
 import io
 import json
+import multiprocessing
+import os
 import statistics
 import sys
 import tempfile
@@ -71,31 +78,87 @@ def heldout_scores(run: Path, data: Path) -> dict:
     return {key: round(doc[key], 4) for key in ("base_l1", "refined_l1", "executed_l1", "token_acc") if key in doc}
 
 
-def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
+def train_data(work: Path, task: str, args) -> Path:
     noisy = f"-noise{args.action_noise:g}" if args.action_noise else ""
-    data = work / f"data-{task}-{args.image_size}{noisy}"
-    collect(data, task, args.demos, 0, args, args.action_noise)
+    return work / f"data-{task}-{args.image_size}{noisy}"
+
+
+def heldout_data(work: Path, task: str, args) -> Path:
+    return work / f"heldout-{task}-{args.image_size}"
+
+
+def collect_all(work: Path, tasks: list[str], args) -> None:
+    """Every task's demos before any cell trains, so parallel cells never collect the same folder."""
+    for task in tasks:
+        collect(train_data(work, task, args), task, args.demos, 0, args, args.action_noise)
+        if args.heldout_demos:
+            # always the expert's own, no noise
+            collect(heldout_data(work, task, args), task, args.heldout_demos, HELDOUT_SEED, args)
+
+
+def budget(args) -> dict:
+    return {"tokenizer_epochs": args.tokenizer_epochs, "policy_epochs": args.policy_epochs,
+            "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "extra": args.extra,
+            "demos": args.demos, "image_size": args.image_size, "action_noise": args.action_noise,
+            "heldout_demos": args.heldout_demos}
+
+
+def cell_record(work: Path, task: str, seed: int, policy: str) -> Path:
+    return work / f"cell-{policy}-{task}-seed{seed}.json"
+
+
+def finished_cell(work: Path, task: str, seed: int, policy: str, args) -> dict | None:
+    """A cell an earlier run of this benchmark finished in `work` with the same budget, else None."""
+    path = cell_record(work, task, seed, policy)
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    return doc["cell"] if doc.get("budget") == budget(args) else None
+
+
+def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
+    data = train_data(work, task, args)
     run = work / f"run-{policy}-{task}-seed{seed}"
     start = time.monotonic()
     code = arpctl(["train", str(data), "--out", str(run), "--force", "--policy", policy,
                    "--seed", str(seed), "--val-episodes", "0",
                    "--tokenizer-epochs", str(args.tokenizer_epochs), "--policy-epochs", str(args.policy_epochs),
                    "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
-                   "--no-plot", *(["--no-progress"] if not args.progress else []), *args.extra])
+                   "--no-plot", *(["--no-progress"] if not args.progress else []),
+                   *(["--threads", str(args.cell_threads)] if args.cell_threads else []), *args.extra])
     if code:
         raise SystemExit(f"train {policy} {task} seed {seed} failed ({code})")
     evals = read_jsonl(run / "eval.jsonl")
     rates = [e["success_rate"] for e in evals]
     seconds = time.monotonic() - start
-    heldout = {}
-    if args.heldout_demos:
-        data = work / f"heldout-{task}-{args.image_size}"
-        collect(data, task, args.heldout_demos, HELDOUT_SEED, args)  # always the expert's own, no noise
-        heldout = heldout_scores(run, data)
-    return {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
+    heldout = heldout_scores(run, heldout_data(work, task, args)) if args.heldout_demos else {}
+    cell = {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
             "profile_s": profile(run, seconds), "heldout": heldout,
             "score_top5": statistics.mean(sorted(rates, reverse=True)[:5]), "last": rates[-1],
             "curve": rates, "run": str(run)}
+    record = cell_record(work, task, seed, policy)
+    record.with_suffix(".tmp").write_text(json.dumps({"budget": budget(args), "cell": cell}))
+    record.with_suffix(".tmp").replace(record)  # only a finished cell leaves a record
+    print(json.dumps(cell), file=sys.stderr)
+    return cell
+
+
+def run_cells(work: Path, keys: list[tuple[str, int, str]], args) -> list[dict]:
+    """Every (task, seed, policy) cell, `args.jobs` at a time, in the order given; finished ones are read."""
+    done = {key: finished_cell(work, *key, args) for key in keys}
+    todo = [key for key in keys if done[key] is None]
+    if args.jobs <= 1:
+        for key in todo:
+            done[key] = run_cell(work, *key, args)
+        return [done[key] for key in keys]
+    # spawned workers (not forked: torch and the renderer hold threads); each cell trains on its share
+    # of the cores, which the parent's `--threads` would otherwise oversubscribe
+    args.cell_threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {key: pool.submit(run_cell, work, *key, args) for key in todo}
+        for key, future in futures.items():
+            done[key] = future.result()
+    return [done[key] for key in keys]
 
 
 def profile(run: Path, seconds: float) -> dict:
@@ -153,20 +216,22 @@ def main() -> None:
                         f"[{paper['eval_every']}]")
     p.add_argument("--eval-episodes", type=int, default=paper["eval_episodes"])
     p.add_argument("--work", help="folder for data and runs [a temporary folder]")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="cells trained at once, in worker processes sharing the cores [1]")
     p.add_argument("--progress", action="store_true", help="show the training progress bars")
     p.add_argument("extra", nargs="*", help="extra `arpctl train` flags (after --)")
     args = p.parse_args()
     seeds = 1 if args.quick else args.seeds
     work = Path(args.work or tempfile.mkdtemp(prefix="arpctl-quality-"))
-    cells = []
-    for task in args.tasks:
-        for seed in range(seeds):
-            for policy in args.policies:
-                cells.append(run_cell(work, task, seed, policy, args))
-                print(json.dumps(cells[-1]), file=sys.stderr)
+    if args.jobs < 1:
+        p.error(f"--jobs must be at least 1, got {args.jobs}")
+    collect_all(work, args.tasks, args)
+    keys = [(task, seed, policy) for task in args.tasks for seed in range(seeds) for policy in args.policies]
+    args.cell_threads = 0  # train's default; set per worker by --jobs
+    cells = run_cells(work, keys, args)
     print(json.dumps({
         "benchmark": "quality", "seeds": seeds, "demos": args.demos, "image_size": args.image_size,
-        "action_noise": args.action_noise,
+        "action_noise": args.action_noise, "jobs": args.jobs, "work": str(work),
         "budget": {"tokenizer_epochs": args.tokenizer_epochs, "policy_epochs": args.policy_epochs,
                    "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "extra": args.extra},
         **summarize(cells, args.tasks, args.policies), "paper": PAPER, "bc_reference": BC_REFERENCE,
