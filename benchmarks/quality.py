@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from arpctl.ablate.cells import BUDGETS, PAPER_EVALUATIONS
+from arpctl.ablate.significance import centred_interval, episode_sample, replicates
 from arpctl.cli import main as _arpctl_main
 from arpctl.util.jsonl import read_jsonl
 
@@ -134,7 +135,7 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
     heldout = heldout_scores(run, heldout_data(work, task, args)) if args.heldout_demos else {}
     cell = {"policy": policy, "task": task, "seed": seed, "minutes": round(seconds / 60, 2),
             "profile_s": profile(run, seconds), "heldout": heldout,
-            "score_top5": statistics.mean(sorted(rates, reverse=True)[:5]), "last": rates[-1],
+            "score_top5": round(statistics.mean(sorted(rates, reverse=True)[:5]), 4), "last": rates[-1],
             "curve": rates, "run": str(run)}
     record = cell_record(work, task, seed, policy)
     record.with_suffix(".tmp").write_text(json.dumps({"budget": budget(args), "cell": cell}))
@@ -172,6 +173,24 @@ def profile(run: Path, seconds: float) -> dict:
             "evaluation_and_other": round(seconds - sum(stages.values()), 1)}
 
 
+def gain_interval(arp: list[dict], bc: list[dict]) -> dict:
+    """ARP - BC on one task, in points: the 95% interval of the paired bootstrap `ablate` tables use.
+
+    Both policies of a seed meet the same evaluation episodes, so the draws are shared. With two
+    seeds or more it resamples seeds and episodes; with one, episodes only (the trained runs held
+    fixed), which is blind to the noise between training seeds and says so (`episodes_only`).
+    """
+    def samples(cells):
+        return [episode_sample(c["seed"], [e["successes"] for e in read_jsonl(Path(c["run"]) / "eval.jsonl")])
+                for c in cells]
+
+    seeds = min(len(arp), len(bc))
+    observed = statistics.mean(c["score_top5"] for c in arp) - statistics.mean(c["score_top5"] for c in bc)
+    low, high = centred_interval(replicates(samples(arp), 0) - replicates(samples(bc), 0), observed, seeds)
+    return {"points": round(100 * observed, 1) + 0.0, "interval_95": [round(100 * low, 1), round(100 * high, 1)],
+            "beyond_noise": low > 0 or high < 0, "episodes_only": seeds < 2}
+
+
 def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
     """Per policy: the mean top-5 score per task and per difficulty group; ARP against BC."""
     out: dict = {}
@@ -193,7 +212,10 @@ def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
                             "points_average": round(100 * (out["arp"]["average"] - out["bc"]["average"]), 1),
                             "ratio_average": (out["arp"]["average"] / out["bc"]["average"]
                                               if out["bc"]["average"] else None),
-                            "beats_on_every_task": all(arp[t] > bc[t] for t in tasks)}
+                            "beats_on_every_task": all(arp[t] > bc[t] for t in tasks),
+                            "interval_per_task": {t: gain_interval(*[[c for c in cells if c["policy"] == p
+                                                                      and c["task"] == t] for p in ("arp", "bc")])
+                                                  for t in tasks}}
     return out
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from arpctl.ablate.cells import evaluation_sample
-from arpctl.ablate.significance import episode_sample, private_key, replicates
+from arpctl.ablate.significance import centred_interval, episode_sample, private_key, replicates
 from arpctl.ablate.tables import AblationTable, Column, render
 from arpctl.train.run_folder import top5_score
 
@@ -65,6 +65,21 @@ def test_one_seed_is_never_a_winner():
     cells = table_of({"good": episode_cell(0.95, 9, seeds=1), "bad": episode_cell(0.05, 10, seeds=1)}).cells()
     assert cells["bad", TASK].tied and cells["bad", TASK].ci is None
     assert not cells["good", TASK].bold
+
+
+def test_one_seed_interval_resamples_episodes_only_and_is_not_widened():
+    """benchmarks/quality.py's ARP-vs-BC interval at one seed: the runs fixed, episodes resampled."""
+    good, bad = episode_cell(0.8, 11, seeds=1), episode_cell(0.4, 12, seeds=1)
+    diff = replicates(good, 0) - replicates(bad, 0)
+    observed = good[0].statistic() - bad[0].statistic()
+    low, high = centred_interval(diff, observed, seeds=1)
+    assert 0 < low < observed < high
+    # the same replicates as if from 4 seeds are widened by sqrt(4/3) about the observed difference
+    low4, high4 = centred_interval(diff, observed, seeds=4)
+    assert np.isclose(observed - low4, np.sqrt(4 / 3) * (observed - low))
+    assert np.isclose(high4 - observed, np.sqrt(4 / 3) * (high - observed))
+    # equal outcomes on both sides (paired draws): exactly zero
+    assert centred_interval(replicates(good, 0) - replicates(good, 0), 0.0, seeds=1) == (0.0, 0.0)
 
 
 def test_the_seed_statistic_is_the_runs_top5_score():

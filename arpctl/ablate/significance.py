@@ -146,9 +146,18 @@ def difference(best: np.ndarray | None, row: np.ndarray | None, observed: float,
     """
     if best is None or row is None or seeds < 2:
         return Difference(None, None, True)
-    diff = best - row
+    low, high = centred_interval(best - row, observed, seeds, level)
+    return Difference(low, high, bool(low <= 0.0 <= high))
+
+
+def centred_interval(diff: np.ndarray, observed: float, seeds: int, level: float = LEVEL) -> tuple[float, float]:
+    """The `level` interval of a difference from its bootstrap replicates `diff`, about `observed`.
+
+    Widened by sqrt(S/(S-1)) for S >= 2 seeds; with one seed the replicates resampled episodes
+    only, and the interval (not widened) says nothing of the noise between training seeds.
+    """
     # about the observed difference: a top-5 score's replicates run high (a resampled evaluation
     # spreads more, and the best five pick the spread up), and rows unlike each other unequally
     spread = np.quantile(diff, [(1 - level) / 2, (1 + level) / 2]) - diff.mean()
-    low, high = observed + np.sqrt(seeds / (seeds - 1)) * spread
-    return Difference(float(low), float(high), bool(low <= 0.0 <= high))
+    low, high = observed + (np.sqrt(seeds / (seeds - 1)) if seeds >= 2 else 1.0) * spread
+    return float(low), float(high)
