@@ -9,6 +9,7 @@ low-dimensional columns are kept in memory.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -124,6 +125,8 @@ class _Writer:
         self.frames = 0
         self.sources: list[str] = []
         self.data_writer = None
+        self.data_sink = None   # the data file, opened here: abort() closes it even when the writer cannot
+        self.data_path: Path | None = None
         self.data_file = (0, 0)
         self.data_bytes = 0
         self.open: _OpenEpisode | None = None
@@ -207,8 +210,12 @@ class _Writer:
 
             path = self.root / DATA_PATH.format(chunk_index=self.data_file[0], file_index=self.data_file[1])
             path.parent.mkdir(parents=True, exist_ok=True)
-            self.data_writer = pq.ParquetWriter(path, table.schema, compression="snappy")
-        self.data_writer.write_table(table)   # one row group per episode
+            self.data_path = path
+            with naming_the_file(path):
+                self.data_sink = pa.OSFile(str(path), "wb")
+                self.data_writer = pq.ParquetWriter(self.data_sink, table.schema, compression="snappy")
+        with naming_the_file(self.data_path):
+            self.data_writer.write_table(table)   # one row group per episode
         self.data_bytes += table.nbytes
         self.episode_rows.append(row)
         self.frames += T
@@ -217,8 +224,10 @@ class _Writer:
 
     def _close_data_file(self) -> None:
         if self.data_writer is not None:
-            self.data_writer.close()
-            self.data_writer = None
+            with naming_the_file(self.data_path):
+                self.data_writer.close()
+            self.data_sink.close()
+            self.data_writer = self.data_sink = None
         self.data_bytes = 0
 
     def _check(self, ep: Episode, label: str) -> None:
@@ -341,14 +350,29 @@ class _Writer:
         }
 
     def abort(self) -> None:
-        if self.data_writer is not None:
-            try:
-                self.data_writer.close()
-            except Exception:  # noqa: BLE001 - already failing; the folder is removed anyway
-                pass
+        # already failing, and the folder is removed anyway: close what can be closed. A writer whose
+        # last flush fails (a full disk) leaves the file open, which would keep the disk busy
+        for closable in (self.data_writer, self.data_sink):
+            if closable is not None:
+                try:
+                    closable.close()
+                except Exception:  # noqa: BLE001
+                    pass
+        self.data_writer = self.data_sink = None
         if not self.videos_closed:
             for video in self.videos.values():
                 video.abort()
+
+
+@contextlib.contextmanager
+def naming_the_file(path: Path):
+    """pyarrow's write errors (a full disk) name no file: the error the user sees names it."""
+    try:
+        yield
+    except OSError as err:
+        if err.filename:
+            raise
+        raise OSError(err.errno, str(err), str(path)) from err
 
 
 def _mb(value: float) -> int | float:
