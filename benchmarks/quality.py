@@ -153,7 +153,7 @@ def run_cells(work: Path, keys: list[tuple[str, int, str]], args) -> list[dict]:
             done[key] = run_cell(work, *key, args)
         return [done[key] for key in keys]
     # spawned workers (not forked: torch and the renderer hold threads); each cell trains on its share
-    # of the cores, which the parent's `--threads` would otherwise oversubscribe
+    # of the cores (torch's default would give every worker all of them)
     args.cell_threads = max(1, (os.cpu_count() or 1) // args.jobs)
     with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {key: pool.submit(run_cell, work, *key, args) for key in todo}
@@ -208,7 +208,7 @@ def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
                        "meets_paper": {g: v >= PAPER[g] for g, v in groups.items()}}
     if "arp" in out and "bc" in out:
         arp, bc = out["arp"]["per_task_score_top5"], out["bc"]["per_task_score_top5"]
-        out["arp_vs_bc"] = {"points_per_task": {t: round(100 * (arp[t] - bc[t]), 1) for t in tasks},
+        out["arp_vs_bc"] = {"points_per_task": {t: round(100 * (arp[t] - bc[t]), 1) + 0.0 for t in tasks},
                             "points_average": round(100 * (out["arp"]["average"] - out["bc"]["average"]), 1),
                             "ratio_average": (out["arp"]["average"] / out["bc"]["average"]
                                               if out["bc"]["average"] else None),
