@@ -254,8 +254,7 @@ def main() -> None:
     print(json.dumps({
         "benchmark": "quality", "seeds": seeds, "demos": args.demos, "image_size": args.image_size,
         "action_noise": args.action_noise, "jobs": args.jobs, "work": str(work),
-        "budget": {"tokenizer_epochs": args.tokenizer_epochs, "policy_epochs": args.policy_epochs,
-                   "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "extra": args.extra},
+        "budget": budget(args),
         **summarize(cells, args.tasks, args.policies), "paper": PAPER, "bc_reference": BC_REFERENCE,
         "cells": cells, "max_minutes_per_cell": max(c["minutes"] for c in cells)}, indent=2))
 

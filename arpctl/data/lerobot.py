@@ -306,7 +306,8 @@ class _Writer:
         data = {k: np.concatenate(v) for k, v in self.columns.items()}
         episodes_path = self.root / EPISODES_PATH
         episodes_path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.Table.from_pylist(self.episode_rows), episodes_path)
+        with naming_the_file(episodes_path):
+            pq.write_table(pa.Table.from_pylist(self.episode_rows), episodes_path)
         _write_tasks(self.root / TASKS_PATH, list(self.tasks))
 
         stats = {key: vector_stats(values) for key, values in data.items()}
@@ -407,4 +408,5 @@ def _write_tasks(path: Path, tasks: list[str]) -> None:
     table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
                       "task": pa.array(tasks, pa.string())})
     table = table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
-    pq.write_table(table, path)
+    with naming_the_file(path):
+        pq.write_table(table, path)
