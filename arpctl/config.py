@@ -157,19 +157,26 @@ class VisionConfig:
     # mish scored 65-75% (same data and Stage II code). silu minus mish, ARP top-5 on button-press and
     # drawer-open, fp32 and bf16 runs: +18, -1, -8, -18 points (mean -2): mish stays
     activation: str = "mish"          # mish | relu | silu
+    # Training: the share of samples whose proprio tokens are zeroed. With 10 demos a policy can copy the
+    # state (the previous hand position in it gives the velocity) and ignore the camera; reach-v3 scored
+    # near blind. At 0.5, same data, seed and tokenizer: reach ARP 36% / BC 39% against 22% / 17%,
+    # sweep-into 22% / 13% against 12% / 12%, assembly 41% / 62% against 44% / 23%; Easy tasks unchanged
+    state_dropout: float = 0.5
 
     SECTION: ClassVar[str] = "vision"
     RANGES: ClassVar[dict] = {"channels": POSITIVE, "visual_dim": POSITIVE, "state_dim_hidden": POSITIVE,
                               "shift_pixels": NON_NEGATIVE, "color_jitter": Range(0.0),
-                              "activation": Choice(("relu", "silu", "mish"))}
+                              "activation": Choice(("relu", "silu", "mish")),
+                              "state_dropout": FRACTION}
 
     def validate(self) -> None:
         check_section(self)
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """A config written before `activation` existed had a Mish CNN: it loads as one whatever the default."""
-        return data if "activation" in data else {**data, "activation": "mish"}
+        """A config written before `activation` existed had a Mish CNN, and one written before
+        `state_dropout` trained with every state: each loads (and resumes) so whatever the default."""
+        return {"activation": "mish", "state_dropout": 0.0, **data}
 
 
 @dataclass
@@ -391,6 +398,7 @@ _QUEST = {
     "tokenizer.width": 256, "tokenizer.encoder_layers": 2, "tokenizer.decoder_layers": 4, "tokenizer.heads": 4,
     "tokenizer.dropout": 0.1,
     "prior.dim": 384, "prior.layers": 6, "prior.heads": 6, "prior.dropout": 0.1,
+    "vision.state_dropout": 0.0,  # QueST trains on every state
     "vision.channels": (64, 128, 256, 512), "vision.visual_dim": 256, "vision.state_dim_hidden": 128,
     "train.batch_size": 128, "train.lr": 1e-4, "train.policy_lr": 1e-4, "train.weight_decay": 1e-4,
     "train.min_lr_ratio": 0.1,
@@ -428,6 +436,7 @@ FLAGS = {
     "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"), "head_base": ("head", "base"),
     "token_noise": ("head", "token_noise"), "refine_reduction": ("head", "reduction"),
     "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
+    "state_dropout": ("vision", "state_dropout"),
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),
     "lr": ("train", "lr"), "policy_lr": ("train", "policy_lr"), "val_episodes": ("train", "val_episodes"),

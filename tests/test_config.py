@@ -100,6 +100,15 @@ def test_configs_written_before_the_vision_activation_load_as_mish():
     assert from_dict(RunConfig, to_dict(cfg)).vision.activation == "relu"
 
 
+def test_configs_written_before_state_dropout_resume_without_it():
+    doc = to_dict(RunConfig())
+    del doc["vision"]["state_dropout"]
+    assert from_dict(RunConfig, doc).vision.state_dropout == 0.0
+    cfg = RunConfig()
+    cfg.vision.state_dropout = 0.25
+    assert from_dict(RunConfig, to_dict(cfg)).vision.state_dropout == 0.25
+
+
 def test_configs_written_before_bc_dropout_give_bc_the_dropout_it_trained_with():
     # BC's transformer used prior.dropout until it had its own; an old run must rebuild that network
     doc = to_dict(RunConfig())

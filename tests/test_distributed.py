@@ -14,7 +14,8 @@ from mw_fixtures import TINY, collect_demos
 
 # no random draws that depend on the shard size: no augmentation, no dropout, a deterministic head
 EXACT = ["--set", "vision.shift_pixels=0", "--set", "vision.color_jitter=0", "--set", "prior.dropout=0",
-         "--head", "mlp", "--tokenizer-epochs", "3", "--policy-epochs", "2", "--steps-per-epoch", "2",
+         "--set", "vision.state_dropout=0", "--head", "mlp", "--tokenizer-epochs", "3", "--policy-epochs", "2",
+         "--steps-per-epoch", "2",
          "--device", "cpu", "--precision", "fp32"]
 
 

@@ -108,6 +108,28 @@ def test_observation_tokens_layout_and_visual_is_the_current_frame():
     assert moved[0] > 0 and torch.all(moved[1:] == 0)
 
 
+def test_state_dropout_zeroes_whole_samples_proprio_tokens_in_training_only():
+    torch.manual_seed(0)
+    cfg = VisionConfig(channels=(8, 16), visual_dim=24, state_dim_hidden=16, state_dropout=0.5,
+                       shift_pixels=0, color_jitter=0.0)
+    enc = ObservationEncoder(["cam"], (32, 32), state_dim=5, history=2, cfg=cfg, dim=16)
+    imgs, states = {"cam": images(64, 2, 32, 32)}, torch.randn(64, 2, 5)
+    raw = enc.proprio(states)  # (B, h, dim), before type and frame embeddings
+    tokens = enc(imgs, states).tokens.view(64, 2, 2, 16)  # frames x [camera, proprio]
+    proprio = tokens[:, :, 1] - enc.type_embed[1] - enc.frame_embed[:, 0]
+    dropped = proprio.abs().amax(dim=(1, 2)) < 1e-6
+    # a sample loses the state of every frame or of none, about half the samples
+    kept = ~dropped
+    torch.testing.assert_close(proprio[kept], raw[kept].detach())
+    assert 16 <= int(dropped.sum()) <= 48
+    # the camera tokens are untouched
+    enc.eval()
+    evaluated = enc(imgs, states).tokens.view(64, 2, 2, 16)
+    torch.testing.assert_close(tokens[:, :, 0], evaluated[:, :, 0])
+    # at evaluation every sample keeps its state
+    torch.testing.assert_close(evaluated[:, :, 1] - enc.type_embed[1] - enc.frame_embed[:, 0], raw.detach())
+
+
 def test_shared_versus_per_camera_cnns():
     shared = ObservationEncoder(["a", "b"], (32, 32), 0, 1, SMALL, dim=16)
     separate = ObservationEncoder(["a", "b"], (32, 32), 0, 1,

@@ -57,6 +57,7 @@ class ObservationEncoder(nn.Module):
         self.image_proj = nn.Linear(cfg.visual_dim, self.dim) if self.cameras else None
         self.proprio = (nn.Sequential(nn.Linear(state_dim, cfg.state_dim_hidden), nn.Mish(),
                                       nn.Linear(cfg.state_dim_hidden, self.dim)) if state_dim > 0 else None)
+        self.state_dropout = cfg.state_dropout
         self.tokens_per_frame = len(self.cameras) + (1 if state_dim > 0 else 0)
         self.n_ctx = history * self.tokens_per_frame
         self.type_embed = nn.Parameter(torch.randn(self.tokens_per_frame, self.dim) * 0.02)
@@ -94,13 +95,25 @@ class ObservationEncoder(nn.Module):
             camera_embeddings.append(emb[:, -1])
             per_frame.append(self.image_proj(emb))
         if self.proprio is not None:
-            per_frame.append(self.proprio(self._check_states(states, batch)))
+            per_frame.append(self._drop_states(self.proprio(self._check_states(states, batch))))
         tokens = torch.stack(per_frame, dim=2) + self.type_embed + self.frame_embed
         if camera_embeddings:
             visual = torch.stack(camera_embeddings, dim=0).mean(dim=0)
         else:
             visual = tokens.new_zeros(batch, 0)
         return ObsFeatures(tokens.reshape(batch, self.n_ctx, self.dim), visual)
+
+    def _drop_states(self, state_tokens: torch.Tensor) -> torch.Tensor:
+        """Training only: zero the proprio tokens (every frame) of a `state_dropout` share of the samples.
+
+        With 10 demos the state alone tells which demo and which step a sample is, and the previous
+        frame's hand position in it gives the current velocity, which predicts the next action: a policy
+        can copy that and ignore the camera (the copycat problem). Without the state on some samples it
+        has to read the image."""
+        if not (self.training and self.state_dropout > 0):
+            return state_tokens
+        keep = torch.rand(state_tokens.shape[0], 1, 1, device=state_tokens.device) >= self.state_dropout
+        return state_tokens * keep.to(state_tokens.dtype)
 
     def _batch_size(self, images: dict[str, torch.Tensor], states: torch.Tensor | None) -> int:
         if self.cameras:

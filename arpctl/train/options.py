@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from arpctl.config import FLAGS, RunConfig, apply_override, apply_preset
+from arpctl.config import FLAGS, RunConfig, VisionConfig, apply_override, apply_preset
 from arpctl.util.errors import UsageError
 
 
@@ -85,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     c = p.add_argument_group("data, schedule and evaluation")
     c.add_argument("--history", type=int, help="observation frames h [1]")
+    c.add_argument("--state-dropout", type=float, metavar="P",
+                   help="share of training samples whose proprio state is zeroed, so the policy reads the "
+                        f"camera instead of copying the state's velocity (Stage II and BC) [{VisionConfig.state_dropout}]")
     c.add_argument("--batch-size", type=int, help="[64]")
     c.add_argument("--seed", type=int, help="[0]")
     c.add_argument("--val-episodes", type=int, help="held-out episodes per task [1]")
