@@ -14,6 +14,7 @@ within `--radius` (reach-v3's success radius, 5 cm). `blind` predicts the traini
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -29,6 +30,8 @@ from arpctl.config import VisionConfig  # noqa: E402
 from arpctl.envs.metaworld import MetaWorldEnv  # noqa: E402
 from arpctl.models.vision import VisionEncoder  # noqa: E402
 from arpctl.sources.metaworld import expert_policy  # noqa: E402
+from arpctl.train.devices import resolve_precision  # noqa: E402
+from arpctl.util.progress import Progress  # noqa: E402
 
 # what each task's policy has to place: raw observation slices of Meta-World's 39-d state
 TARGETS = {"goal": slice(36, 39), "object": slice(4, 7)}
@@ -54,7 +57,7 @@ def layout_frames(task: str, seeds: range, image_size: int, target: str, every: 
 
 
 def train_probe(cfg: VisionConfig, frames: np.ndarray, labels: np.ndarray, steps: int, batch: int,
-                seed: int) -> torch.nn.Module:
+                seed: int, precision, desc: str) -> torch.nn.Module:
     torch.manual_seed(seed)
     encoder = VisionEncoder(cfg, frames.shape[1:3])
     model = torch.nn.Sequential(encoder, torch.nn.Mish(), torch.nn.Linear(cfg.visual_dim, labels.shape[1]))
@@ -62,15 +65,23 @@ def train_probe(cfg: VisionConfig, frames: np.ndarray, labels: np.ndarray, steps
     images, targets = torch.from_numpy(frames), torch.from_numpy(labels)
     rng = np.random.default_rng(seed)
     model.train()
-    for _ in range(steps):
-        pick = torch.from_numpy(rng.integers(0, len(images), batch))
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            pred = model(images[pick]).float()
-        loss = torch.nn.functional.smooth_l1_loss(pred, targets[pick], beta=0.01)
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        optim.step()
+    with Progress(steps, desc, unit="step") as bar:
+        for _ in range(steps):
+            pick = torch.from_numpy(rng.integers(0, len(images), batch))
+            with precision.autocast():  # what `arpctl train` picks: bf16 only where the CPU has it
+                pred = model(images[pick]).float()
+            loss = torch.nn.functional.smooth_l1_loss(pred, targets[pick], beta=0.01)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            bar.update(1, loss=round(loss.item(), 4))
     return model.eval()
+
+
+def predict(model: torch.nn.Module, frames: np.ndarray, precision) -> np.ndarray:
+    with torch.inference_mode(), precision.autocast():
+        return torch.cat([model(torch.from_numpy(chunk)).float()
+                          for chunk in np.array_split(frames, max(len(frames) // 256, 1))]).numpy()
 
 
 def scores(pred: np.ndarray, labels: np.ndarray, radius: float) -> dict:
@@ -80,12 +91,19 @@ def scores(pred: np.ndarray, labels: np.ndarray, radius: float) -> dict:
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
+    """"NAME:KEY=VALUE,..." -> (NAME, {KEY: VALUE}); a bad key or value is a one-line error."""
     name, _, settings = text.partition(":")
+    fields = {f.name for f in dataclasses.fields(VisionConfig)}
     values = {}
     for item in filter(None, settings.split(",")):
         key, _, value = item.partition("=")
-        values[key] = json.loads(value)
-    return name, values
+        if key not in fields:
+            raise SystemExit(f"--variant {text}: {key!r} is not a VisionConfig field ({', '.join(sorted(fields))})")
+        try:
+            values[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise SystemExit(f"--variant {text}: {key}={value!r} is not a JSON value") from None
+    return name or "default", values
 
 
 def main(argv=None) -> int:
@@ -107,12 +125,13 @@ def main(argv=None) -> int:
                     help="NAME:KEY=VALUE,... VisionConfig fields (JSON values); repeatable")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    precision = resolve_precision("auto", torch.device("cpu"))
     target = args.target or ("goal" if args.task == "reach-v3" else "object")
     variants = [parse_variant(v) for v in (args.variant or ["default:"])]
     train = layout_frames(args.task, range(args.train_layouts), args.image_size, target, args.every, args.max_steps)
     test = layout_frames(args.task, range(10_000, 10_000 + args.test_layouts), args.image_size, target,
                          args.every, args.max_steps)
-    out = {"benchmark": "localization", "task": args.task, "target": target, "image_size": args.image_size,
+    out = {"benchmark": "localization", "task": args.task, "precision": precision.name, "target": target, "image_size": args.image_size,
            "train_layouts": args.train_layouts, "test_layouts": args.test_layouts,
            "train_frames": len(train[0]), "test_frames": len(test[0]), "steps": args.steps,
            "blind": scores(np.broadcast_to(train[1].mean(0), test[1].shape), test[1], args.radius),
@@ -121,13 +140,10 @@ def main(argv=None) -> int:
         runs = []
         for seed in range(args.seeds):
             start = time.perf_counter()
-            model = train_probe(VisionConfig(**values), *train, args.steps, args.batch, seed)
-            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-                pred = torch.cat([model(torch.from_numpy(chunk)).float()
-                                  for chunk in np.array_split(test[0], max(len(test[0]) // 256, 1))]).numpy()
-                fit = torch.cat([model(torch.from_numpy(chunk)).float()
-                                 for chunk in np.array_split(train[0], max(len(train[0]) // 256, 1))]).numpy()
-            runs.append({"test": scores(pred, test[1], args.radius), "train": scores(fit, train[1], args.radius),
+            model = train_probe(VisionConfig(**values), *train, args.steps, args.batch, seed, precision,
+                                f"{name} seed {seed}")
+            runs.append({"test": scores(predict(model, test[0], precision), test[1], args.radius),
+                         "train": scores(predict(model, train[0], precision), train[1], args.radius),
                          "seconds": round(time.perf_counter() - start, 1)})
             print(f"{name} seed {seed}: {runs[-1]}", file=sys.stderr)
         out["variants"][name] = {"settings": values, "runs": runs,
