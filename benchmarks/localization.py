@@ -3,8 +3,8 @@
 Success on reach-v3 and sweep-into-v3 hinges on placing one small thing (reach's 1-2 pixel goal dot,
 sweep-into's puck) that the proprio state does not hold, from 10 demos: 10 layouts. This isolates
 that from the policy: frames of the scripted expert's episodes on `--train-layouts` layouts, each
-labelled with the object's position, train an encoder (arpctl's VisionEncoder at the given
-`--set vision.KEY=VALUE` variants, with its training augmentation) and a linear read-out to regress
+labelled with the object's position, train an encoder (arpctl's VisionEncoder at each
+`--variant NAME:KEY=VALUE,...` of VisionConfig, with its training augmentation) and a linear read-out to regress
 the position; frames of `--test-layouts` other layouts measure it: the mean 3-D error and the share
 within `--radius` (reach-v3's success radius, 5 cm). `blind` predicts the training layouts' mean.
 
@@ -131,7 +131,8 @@ def main(argv=None) -> int:
     train = layout_frames(args.task, range(args.train_layouts), args.image_size, target, args.every, args.max_steps)
     test = layout_frames(args.task, range(10_000, 10_000 + args.test_layouts), args.image_size, target,
                          args.every, args.max_steps)
-    out = {"benchmark": "localization", "task": args.task, "precision": precision.name, "target": target, "image_size": args.image_size,
+    out = {"benchmark": "localization", "task": args.task, "precision": precision.name, "target": target,
+           "image_size": args.image_size,
            "train_layouts": args.train_layouts, "test_layouts": args.test_layouts,
            "train_frames": len(train[0]), "test_frames": len(test[0]), "steps": args.steps,
            "blind": scores(np.broadcast_to(train[1].mean(0), test[1].shape), test[1], args.radius),
