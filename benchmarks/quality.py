@@ -13,9 +13,12 @@ Goals: ARP beats BC on every task, by 10 points on average; the paper's Easy (91
   python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 --policies arp
   python benchmarks/quality.py --quick --tasks drawer-open-v3 -- --token-noise 0.2   # a train flag
   python benchmarks/quality.py --quick --jobs 2 --work W     # two cells at a time, one thread each
+  python benchmarks/quality.py --cells W/cell-*.json V/cell-arp-reach-v3-seed0.json   # summary only
 
 With `--work W` a finished cell leaves `W/cell-POLICY-TASK-seedN.json`, and a later run with the same
 W and budget reads it instead of training again, so an interrupted benchmark picks up where it stopped.
+`--cells` prints the same summary from cell records alone (cells of different runs, e.g. ones trained one
+task at a time with their own `-- ...` flags), training nothing; each record's run folder must still exist.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ PAPER = {"easy": 0.915, "medium": 0.713, "hard": 0.658}
 # an external plain behaviour-cloning CNN measured on this kind of machine (REFERENCE.md), seed 0:
 # the in-tree baseline (--policy bc) should at least match it
 BC_REFERENCE = {"reach-v3": 0.25, "drawer-open-v3": 0.95, "button-press-topdown-v3": 1.0}
+DEFAULT_CAMERAS = ["corner2"]  # QueST's and LeRobot's Meta-World view
 
 
 def arpctl(argv: list[str]) -> int:
@@ -63,7 +67,7 @@ def collect(data: Path, task: str, episodes: int, seed: int, args, action_noise:
         return
     code = arpctl(["collect", "metaworld", "--task", task, "--episodes", str(episodes), "--out", str(data),
                    "--image-size", str(args.image_size), "--seed", str(seed), "--action-noise", str(action_noise),
-                   "--no-progress"])
+                   "--camera", ",".join(args.camera), "--no-progress"])
     if code:
         raise SystemExit(f"collect {task} failed ({code})")
 
@@ -79,13 +83,18 @@ def heldout_scores(run: Path, data: Path) -> dict:
     return {key: round(doc[key], 4) for key in ("base_l1", "refined_l1", "executed_l1", "token_acc") if key in doc}
 
 
+def views(args) -> str:
+    """The folder-name part of the cameras: none for the one default camera, as before."""
+    return "" if args.camera == DEFAULT_CAMERAS else "-" + "+".join(args.camera)
+
+
 def train_data(work: Path, task: str, args) -> Path:
     noisy = f"-noise{args.action_noise:g}" if args.action_noise else ""
-    return work / f"data-{task}-{args.image_size}{noisy}"
+    return work / f"data-{task}-{args.image_size}{views(args)}{noisy}"
 
 
 def heldout_data(work: Path, task: str, args) -> Path:
-    return work / f"heldout-{task}-{args.image_size}"
+    return work / f"heldout-{task}-{args.image_size}{views(args)}"
 
 
 def collect_all(work: Path, tasks: list[str], args) -> None:
@@ -98,10 +107,11 @@ def collect_all(work: Path, tasks: list[str], args) -> None:
 
 
 def budget(args) -> dict:
+    cameras = {} if args.camera == DEFAULT_CAMERAS else {"cameras": args.camera}  # older records match
     return {"tokenizer_epochs": args.tokenizer_epochs, "policy_epochs": args.policy_epochs,
             "eval_every": args.eval_every, "eval_episodes": args.eval_episodes, "extra": args.extra,
             "demos": args.demos, "image_size": args.image_size, "action_noise": args.action_noise,
-            "heldout_demos": args.heldout_demos}
+            "heldout_demos": args.heldout_demos, **cameras}
 
 
 def cell_record(work: Path, task: str, seed: int, policy: str) -> Path:
@@ -219,6 +229,40 @@ def summarize(cells: list[dict], tasks: list[str], policies: list[str]) -> dict:
     return out
 
 
+def read_cells(paths: list[str]) -> tuple[list[dict], list[dict]]:
+    """Cell records and their budgets; a missing or foreign file, or a duplicate cell, is a one-line error."""
+    cells, budgets, seen = [], [], {}
+    for path in map(Path, paths):
+        try:
+            doc = json.loads(path.read_text())
+            cell, cell_budget = doc["cell"], doc["budget"]
+            key = (cell["policy"], cell["task"], cell["seed"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SystemExit(f"--cells {path}: not a cell record of this benchmark ({exc})") from None
+        if key in seen:
+            raise SystemExit(f"--cells {path}: {'/'.join(map(str, key))} is also in {seen[key]}")
+        if not (Path(cell["run"]) / "eval.jsonl").is_file():
+            raise SystemExit(f"--cells {path}: its run {cell['run']} has no eval.jsonl (moved or removed?)")
+        seen[key] = path
+        cells.append(cell)
+        budgets.append({"cell": str(path), **cell_budget})
+    return cells, budgets
+
+
+def summarize_records(paths: list[str]) -> dict:
+    cells, budgets = read_cells(paths)
+    tasks = [t for t in TASKS if any(c["task"] == t for c in cells)]
+    tasks += sorted({c["task"] for c in cells} - set(tasks))
+    policies = [p for p in ("arp", "bc") if any(c["policy"] == p for c in cells)]
+    missing = [f"{p} {t}" for p in policies for t in tasks if not any(c["policy"] == p and c["task"] == t
+                                                                      for c in cells)]
+    if missing:
+        raise SystemExit(f"--cells: no record for {', '.join(missing)} (every policy needs every task)")
+    return {"benchmark": "quality", "from_cells": len(cells), "budgets": budgets,
+            **summarize(cells, tasks, policies), "paper": PAPER, "bc_reference": BC_REFERENCE,
+            "cells": cells, "max_minutes_per_cell": max(c["minutes"] for c in cells)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="one seed")
@@ -228,6 +272,8 @@ def main() -> None:
     p.add_argument("--demos", type=int, default=10)
     p.add_argument("--heldout-demos", type=int, default=10, help="demos for the offline score (0: none) [10]")
     p.add_argument("--image-size", type=int, default=64, help="camera resolution [64]")
+    p.add_argument("--camera", action="append", default=None,
+                   help="a camera the demos record (repeat for several views) [corner2]")
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="collect the training demos with this action noise (collect --action-noise) [0]")
     paper = BUDGETS["paper"]   # train's defaults, as `ablate --budget paper` runs them
@@ -241,9 +287,15 @@ def main() -> None:
     p.add_argument("--jobs", type=int, default=1,
                    help="cells trained at once, in worker processes sharing the cores [1]")
     p.add_argument("--progress", action="store_true", help="show the training progress bars")
+    p.add_argument("--cells", nargs="+", metavar="CELL_JSON",
+                   help="summarise these cell records (W/cell-*.json) instead of training")
     p.add_argument("extra", nargs="*", help="extra `arpctl train` flags (after --)")
     args = p.parse_args()
+    if args.cells:
+        print(json.dumps(summarize_records(args.cells), indent=2))
+        return
     seeds = 1 if args.quick else args.seeds
+    args.camera = list(dict.fromkeys(args.camera or DEFAULT_CAMERAS))
     work = Path(args.work or tempfile.mkdtemp(prefix="arpctl-quality-"))
     if args.jobs < 1:
         p.error(f"--jobs must be at least 1, got {args.jobs}")
@@ -253,6 +305,7 @@ def main() -> None:
     cells = run_cells(work, keys, args)
     print(json.dumps({
         "benchmark": "quality", "seeds": seeds, "demos": args.demos, "image_size": args.image_size,
+        "cameras": args.camera,
         "action_noise": args.action_noise, "jobs": args.jobs, "work": str(work),
         "budget": budget(args),
         **summarize(cells, args.tasks, args.policies), "paper": PAPER, "bc_reference": BC_REFERENCE,

@@ -106,3 +106,29 @@ def test_cli_usage_errors(tmp_path, capsys):
     with pytest.raises(UsageError):
         collect_metaworld([], 1, tmp_path / "y")
     assert not (tmp_path / "x").exists()
+
+
+def test_two_cameras_are_two_videos_read_back_as_rendered(tmp_path, capsys):
+    out = tmp_path / "views"
+    assert main(["collect", "metaworld", "--task", "reach-v3", "--episodes", "1", "--out", str(out),
+                 "--image-size", "32", "--camera", "corner2", "--camera", "corner3,corner2", "--json",
+                 "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["cameras"] == ["corner2", "corner3"]
+    info = json.loads((out / "meta/info.json").read_text())
+    assert {"observation.images.corner2", "observation.images.corner3"} <= set(info["features"])
+    with MetaWorldEnv("reach-v3", image_size=32, camera=["corner2", "corner3"]) as env:
+        original, _ = record_demo(env, expert_policy("reach-v3"), 0, 0.0, np.random.default_rng(0))
+    b = ChunkDataset(out, horizon=4).batch(np.arange(original.length))
+    for camera in ("corner2", "corner3"):
+        assert np.array_equal(b["images"][camera][:, 0], original.images[camera])
+    # the views differ: not one camera written twice
+    assert not np.array_equal(original.images["corner2"], original.images["corner3"])
+
+
+def test_an_unknown_camera_names_the_valid_ones_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "x"
+    assert main(["collect", "metaworld", "--task", "reach-v3", "--episodes", "1", "--out", str(out),
+                 "--image-size", "32", "--camera", "corner2,wrist", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "'wrist'" in err and "corner3" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()

@@ -2,6 +2,7 @@
 
   arpctl collect metaworld --task pick-place-v3 --episodes 10 --out data/mw-pick-place
   arpctl collect metaworld --task reach-v3 --task drawer-open-v3 --episodes 10 --out data/mw-two
+  arpctl collect metaworld --task reach-v3 --camera corner2 --camera corner3 --out data/mw-two-views
 
 Episodes run on seeds seed, seed+1, ...; a demo whose expert fails is dropped and the next seed
 is tried. A demo stops 10 steps after the first success. Several --task values make one
@@ -22,7 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=10, help="successful demos per task [10]")
     p.add_argument("--out", required=True, help="the dataset folder to create")
     p.add_argument("--seed", type=int, default=0, help="first reset seed [0]")
-    p.add_argument("--camera", default="corner2", help="camera to record [corner2]")
+    p.add_argument("--camera", action="append", default=None, metavar="CAMERA",
+                   help="a Meta-World camera to record (repeat, or comma-separate, for several views; "
+                        "policies read every one) [corner2]")
     p.add_argument("--image-size", type=int, default=128, help="square image size in pixels [128]")
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="std of Gaussian noise on the executed action; the clean action is recorded [0]")
@@ -38,13 +41,15 @@ def run(args: argparse.Namespace) -> int:
     from arpctl.sources.metaworld import collect_metaworld
 
     tasks = [t.strip() for value in args.task for t in value.split(",") if t.strip()]
+    cameras = list(dict.fromkeys(c.strip() for value in args.camera or ["corner2"]
+                                 for c in value.split(",") if c.strip()))
     check_at_least("--episodes", args.episodes, 1)
     check_at_least("--seed", args.seed, 0)
     check_image_size("--image-size", args.image_size)
     check_at_least("--action-noise", args.action_noise, 0.0)
     check_at_least("--max-steps", args.max_steps, 1)
     summary = collect_metaworld(tasks, args.episodes, args.out, seed=args.seed,
-                                image_size=args.image_size, camera=args.camera,
+                                image_size=args.image_size, camera=cameras,
                                 action_noise=args.action_noise, force=args.force,
                                 progress=not args.no_progress, max_steps=args.max_steps)
     if args.json:

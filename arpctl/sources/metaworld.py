@@ -95,7 +95,7 @@ def record_demo(env, policy, seed: int, action_noise: float, rng: np.random.Gene
 
 
 def expert_episodes(tasks: Sequence[str], episodes: int, seed: int = 0, image_size: int = 128,
-                    camera: str = "corner2", action_noise: float = 0.0, max_steps: int = 500,
+                    camera: str | Sequence[str] = "corner2", action_noise: float = 0.0, max_steps: int = 500,
                     record: CollectLog | None = None, on_demo=None) -> Iterator[Episode]:
     """Yield `episodes` successful demos per task, on seeds seed, seed+1, ... (failures skipped).
 
@@ -130,11 +130,12 @@ def expert_episodes(tasks: Sequence[str], episodes: int, seed: int = 0, image_si
 
 
 def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.PathLike,
-                      seed: int = 0, image_size: int = 128, camera: str = "corner2",
+                      seed: int = 0, image_size: int = 128, camera: str | Sequence[str] = "corner2",
                       action_noise: float = 0.0, force: bool = False, progress: bool = True,
                       max_steps: int = 500) -> dict:
     """Collect scripted demos of each task into one LeRobotDataset v3.0 folder at `out`.
 
+    `camera`: one Meta-World camera or several (each a video of the dataset).
     Returns the writer's summary plus failed (per task), seconds and demos_per_s.
     """
     from arpctl.data.lerobot import write_dataset
@@ -146,6 +147,9 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
         raise UsageError("no Meta-World task given")
     for task in tasks:
         expert_policy(task)  # a bad name fails here, before anything is written
+    cameras = [camera] if isinstance(camera, str) else list(camera)
+    if not cameras:
+        raise UsageError("no Meta-World camera given")
     check_at_least("--episodes", episodes, 1)
     guard_output(out, DATASET, force)
 
@@ -156,7 +160,7 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
             bar.set(task=task, failed=sum(map(len, record.failed.values())))
             bar.update(1 if ok else 0)
 
-        demos = expert_episodes(tasks, episodes, seed=seed, image_size=image_size, camera=camera,
+        demos = expert_episodes(tasks, episodes, seed=seed, image_size=image_size, camera=cameras,
                                 action_noise=action_noise, max_steps=max_steps, record=record,
                                 on_demo=on_demo)
         # seeds/failed_seeds are filled in while the writer consumes `demos`, before it
@@ -164,7 +168,8 @@ def collect_metaworld(tasks: str | Sequence[str], episodes: int, out: str | os.P
         provenance = {
             "source": "metaworld",
             "tasks": tasks,
-            "camera": camera,
+            "camera": cameras[0],  # what a one-camera dataset recorded before `cameras`
+            "cameras": cameras,
             "image_size": image_size,
             "action_noise": action_noise,
             "max_steps": max_steps,
