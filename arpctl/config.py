@@ -197,12 +197,14 @@ class PriorConfig:
     dim: int = 128                    # QueST: 384
     layers: int = 2                   # QueST: 6
     heads: int = 4                    # QueST: 6
-    # QueST's 0.1 let the prior learn its 10 demos' tokens by heart (sweep-into: training CE 0.09,
-    # token accuracy 0.97; 0.30 on held-out demos). 0.3, same Stage I, seed and data: sweep-into 27%
-    # against 8%, assembly 57% / 72% against 29% / 42% (seeds 0 / 1), drawer-open 100% as before
-    dropout: float = 0.3
+    # QueST's 0.1. With every state in training the prior learnt its 10 demos' tokens by heart, and
+    # 0.3 won (sweep-into 27% against 8%, assembly 57% / 72% against 29% / 42%). With the state
+    # dropout (vision.state_dropout 0.5) that job is done, and 0.1 wins back, same Stage I, data and
+    # seed: assembly 61% against 41%, sweep-into 25% against 22%, reach 34% against 36%, the Easy
+    # pair 100% as at 0.3, and a lower held-out action error on all five (CHANGELOG)
+    dropout: float = 0.1
     # the BC baseline's transformer has the prior's size, and its own dropout: at 0.3 it did not gain (-4,
-    # -11 and 0 points on the same pairs), so the baseline keeps the 0.1 its figures were made with
+    # -11 and 0 points on the prior's 0.3 pairs), so the baseline keeps 0.1
     bc_dropout: float = 0.1
     top_k: int = 0                    # 0 = greedy decoding at inference
     temperature: float = 1.0
