@@ -208,10 +208,23 @@ class PriorConfig:
     bc_dropout: float = 0.1
     top_k: int = 0                    # 0 = greedy decoding at inference
     temperature: float = 1.0
+    # Cross-entropy treats every wrong code alike, though a code one quantizer level off decodes to
+    # nearly the same actions. > 0: the target is a Gaussian over the codes, this wide in neighbour
+    # steps (Quantizer.neighbour_grid), so the prior learns which codes lie near the demo's; 0: one-hot.
+    # At 0.5 a code one level off weighs e^-2 of the demo's
+    code_smoothing: float = 0.5
+    # the chunk is decoded from the generated codes (argmax), or from each token's expected code under
+    # the prior's distribution (expected: between grid points where the prior is unsure); the head's
+    # base in training is decoded the same way (with top_k the fed-back tokens are sampled, the decoded
+    # codes are still the expected ones). The two together, against one-hot + argmax, same Stage I,
+    # data and seed: held-out executed-action error -8% reach, -19% sweep-into, -10%
+    # button-press-topdown, -36% assembly; success 27 / 29 / 100 / 62% against 28 / 17 / 100 / 41%
+    decode: str = "expected"          # argmax | expected
 
     SECTION: ClassVar[str] = "prior"
     RANGES: ClassVar[dict] = {"dim": POSITIVE, "layers": POSITIVE, "heads": POSITIVE, "dropout": FRACTION,
-                              "bc_dropout": FRACTION, "top_k": NON_NEGATIVE, "temperature": Range(0.0)}
+                              "bc_dropout": FRACTION, "top_k": NON_NEGATIVE, "temperature": Range(0.0),
+                              "code_smoothing": Range(0.0), "decode": Choice(("argmax", "expected"))}
 
     def validate(self) -> None:
         check_section(self)
@@ -220,10 +233,12 @@ class PriorConfig:
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """A config written before `bc_dropout` existed gave BC the prior's dropout: it loads so."""
-        if "bc_dropout" in data or "dropout" not in data:
-            return data
-        return {**data, "bc_dropout": data["dropout"]}
+        """A config written before `bc_dropout` existed gave BC the prior's dropout, and one written
+        before `code_smoothing` and `decode` trained on one-hot targets and decoded argmax codes: each
+        loads (and resumes) so."""
+        if "dropout" in data and "bc_dropout" not in data:
+            data = {**data, "bc_dropout": data["dropout"]}
+        return {"code_smoothing": 0.0, "decode": "argmax", **data}
 
 
 @dataclass
@@ -401,6 +416,7 @@ _QUEST = {
     "tokenizer.dropout": 0.1,
     "prior.dim": 384, "prior.layers": 6, "prior.heads": 6, "prior.dropout": 0.1,
     "vision.state_dropout": 0.0,  # QueST trains on every state
+    "prior.code_smoothing": 0.0, "prior.decode": "argmax",  # QueST's one-hot cross-entropy, argmax codes
     "vision.channels": (64, 128, 256, 512), "vision.visual_dim": 256, "vision.state_dim_hidden": 128,
     "train.batch_size": 128, "train.lr": 1e-4, "train.policy_lr": 1e-4, "train.weight_decay": 1e-4,
     "train.min_lr_ratio": 0.1,
@@ -438,6 +454,7 @@ FLAGS = {
     "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"), "head_base": ("head", "base"),
     "token_noise": ("head", "token_noise"), "refine_reduction": ("head", "reduction"),
     "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
+    "code_smoothing": ("prior", "code_smoothing"), "decode": ("prior", "decode"),
     "state_dropout": ("vision", "state_dropout"),
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),

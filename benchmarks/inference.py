@@ -22,13 +22,16 @@ from arpctl.models.policy import ARPPolicy, SkillModel
 
 HEADS = [("none", {}), ("mlp", {}), ("irh", {"irh_steps": 2}), ("ddpm", {"ddpm_infer_steps": 100}),
          ("flow", {"flow_steps": 10})]
+# the default decodes each token's expected code (prior.decode); ARP with argmax codes is timed beside it
 
 
-def make_policy(head: str, overrides: dict, image_size: int) -> ARPPolicy:
+def make_policy(head: str, overrides: dict, image_size: int, prior: dict | None = None) -> ARPPolicy:
     cfg = RunConfig()
     cfg.head.name = head
     for key, value in overrides.items():
         setattr(cfg.head, key, value)
+    for key, value in (prior or {}).items():
+        setattr(cfg.prior, key, value)
     meta = DatasetMeta(action_dim=4, state_dim=8, cameras=["corner2"], image_shape=[image_size, image_size],
                        tasks=["reach-v3"], fps=80.0, action_low=[-1.0] * 4, action_high=[1.0] * 4,
                        state_mean=[0.0] * 8, state_std=[1.0] * 8)
@@ -57,15 +60,15 @@ def median_ms(fn, repeats: int, warmup: int = 5) -> dict:
 def profile(policy: ARPPolicy, repeats: int) -> dict:
     batch = observation(policy)
     context = policy.context(batch)
-    tokens, cond = policy.prior.generate(context, temperature=0.0)
-    base = policy._decode(tokens, batch)
+    tokens, cond, logits = policy.prior.generate_with_logits(context, temperature=0.0)
+    base = policy._decode(tokens, logits, batch)
     return {
         "step": median_ms(lambda: policy.act(batch), repeats),
         "observation": median_ms(lambda: policy.context(batch), repeats),
         "tokens_kv_cache": median_ms(lambda: policy.prior.generate(context, temperature=0.0), repeats),
         "tokens_no_cache": median_ms(lambda: policy.prior.generate(context, temperature=0.0, use_cache=False),
                                      repeats),
-        "decode": median_ms(lambda: policy._decode(tokens, batch), repeats),
+        "decode": median_ms(lambda: policy._decode(tokens, logits, batch), repeats),
         "head": median_ms(lambda: policy.head.sample(cond, base), repeats),
         "head_passes": policy.head.passes_per_sample,
     }
@@ -86,9 +89,12 @@ def main() -> None:
         for head, overrides in HEADS:
             label = {"irh": "irh-2", "ddpm": "ddpm-100", "flow": "flow-10"}.get(head, head)
             results[label] = profile(make_policy(head, overrides, size), repeats)
+        results["irh-2-argmax"] = profile(make_policy("irh", {"irh_steps": 2}, size, prior={"decode": "argmax"}),
+                                          repeats)
         arp = results["irh-2"]["step"]["median_ms"]
         by_size[str(size)] = {
             "heads": results, "arp_step_ms": arp, "meets_goal": arp < 10.0,
+            "expected_codes_overhead_ms": round(arp - results["irh-2-argmax"]["step"]["median_ms"], 3),
             "irh_overhead_ms": round(arp - results["none"]["step"]["median_ms"], 3),
             "kv_cache_speedup": round(results["irh-2"]["tokens_no_cache"]["median_ms"]
                                       / results["irh-2"]["tokens_kv_cache"]["median_ms"], 2),

@@ -119,6 +119,26 @@ def test_configs_written_before_bc_dropout_give_bc_the_dropout_it_trained_with()
     assert from_dict(RunConfig, to_dict(RunConfig())).prior.bc_dropout == RunConfig().prior.bc_dropout
 
 
+def test_configs_written_before_code_smoothing_load_with_one_hot_targets_and_argmax_codes():
+    doc = to_dict(RunConfig())
+    del doc["prior"]["code_smoothing"], doc["prior"]["decode"]
+    old = from_dict(RunConfig, doc).prior
+    assert (old.code_smoothing, old.decode) == (0.0, "argmax")
+    assert (RunConfig().prior.code_smoothing, RunConfig().prior.decode) == (0.5, "expected")
+    cfg = RunConfig()
+    cfg.prior.code_smoothing, cfg.prior.decode = 0.25, "argmax"
+    kept = from_dict(RunConfig, to_dict(cfg)).prior
+    assert (kept.code_smoothing, kept.decode) == (0.25, "argmax")
+
+
+def test_the_quest_preset_keeps_quests_one_hot_prior():
+    from arpctl.config import apply_preset
+
+    cfg = RunConfig()
+    apply_preset(cfg, "quest")
+    assert (cfg.prior.code_smoothing, cfg.prior.decode) == (0.0, "argmax")
+
+
 def test_bc_builds_its_transformer_with_its_own_dropout():
     from arpctl.data.meta import DatasetMeta
     from arpctl.models.bc import BCPolicy

@@ -227,7 +227,7 @@ def test_the_heads_loss_weighs_as_the_papers_chunk_sums(reduction, scale):
              "action_is_pad": torch.zeros(4, 8, dtype=torch.bool), "task_index": torch.zeros(4, dtype=torch.long)}
     loss, logs = policy.loss(batch, refine_weight=0.5)
     assert logs["refine_loss"] > 0
-    assert loss.item() == pytest.approx(logs["prior_ce"] + 0.5 * scale * logs["refine_loss"], rel=1e-5)
+    assert loss.item() == pytest.approx(logs["prior_loss"] + 0.5 * scale * logs["refine_loss"], rel=1e-5)
 
 
 def test_a_config_written_before_the_reduction_option_keeps_per_element_means():

@@ -110,3 +110,64 @@ def test_sampling_frequencies_follow_the_tempered_distribution(top_k):
     freq = torch.bincount(draws, minlength=5).float() / rows
     torch.testing.assert_close(freq, expected, atol=0.01, rtol=0)
     assert torch.equal(sample_logits(logits[None], temperature=0, top_k=top_k, generator=None), torch.tensor([1]))
+
+
+def test_generate_with_logits_returns_the_logits_each_greedy_token_is_the_argmax_of():
+    prior = tiny_prior()
+    context = torch.randn(4, LC, DIM)
+    tokens, cond, logits = prior.generate_with_logits(context, temperature=0)
+    assert logits.shape == (4, N, V)
+    assert torch.equal(logits.argmax(-1), tokens)
+    # the teacher-forced pass over those tokens gives the same logits
+    forced, forced_cond = prior(context, tokens)
+    torch.testing.assert_close(forced.float(), logits, atol=1e-5, rtol=1e-4)
+    plain, plain_cond = prior.generate(context, temperature=0)
+    assert torch.equal(plain, tokens) and torch.equal(plain_cond, cond)
+
+
+def test_smoothed_code_targets_weigh_codes_by_their_distance_on_the_neighbour_grid():
+    from arpctl.models.prior import smoothed_code_targets
+    from arpctl.quantizers.fsq import FSQ
+
+    fsq = FSQ((5, 3))
+    grid = fsq.neighbour_grid()
+    target = torch.tensor([[7]])                 # digits (2, 1): the centre of both dimensions
+    q = smoothed_code_targets(grid, target, width=0.5)[0, 0]
+    torch.testing.assert_close(q.sum(), torch.tensor(1.0))
+    digits = (torch.arange(15)[:, None] // fsq.basis) % fsq.levels.long()
+    steps = (digits - digits[7]).abs().sum(-1)
+    # one level off in one dimension: exp(-1 / (2 * 0.25)) of the target's weight; two off: exp(-4)
+    torch.testing.assert_close(q[steps == 1] / q[7], torch.full(((steps == 1).sum(),), float(torch.exp(torch.tensor(-2.0)))))
+    assert q.argmax() == 7 and (q[steps == 2] < q[steps == 1].min()).all()
+    # a narrow width is the one-hot target
+    assert smoothed_code_targets(grid, target, width=1e-3)[0, 0, 7] > 1 - 1e-6
+
+
+def test_expected_codes_are_the_code_under_a_confident_distribution_and_between_codes_otherwise():
+    from arpctl.models.prior import expected_codes
+    from arpctl.quantizers.fsq import FSQ
+
+    fsq = FSQ((5, 3))
+    table = fsq.code_table()
+    confident = torch.full((1, 1, 15), -1e4)
+    confident[0, 0, 4] = 0.0
+    torch.testing.assert_close(expected_codes(confident, table)[0, 0], table[4])
+    split = torch.full((1, 1, 15), -1e4)
+    split[0, 0, [3, 4]] = 0.0
+    torch.testing.assert_close(expected_codes(split, table)[0, 0], (table[3] + table[4]) / 2)
+
+
+@pytest.mark.parametrize("name", ["fsq", "lfq", "vq"])
+def test_every_quantizers_neighbour_grid_puts_a_near_miss_about_one_step_away(name):
+    from arpctl.config import TokenizerConfig
+    from arpctl.quantizers import build_quantizer
+
+    torch.manual_seed(0)
+    cfg = TokenizerConfig(quantizer=name)
+    quantizer = build_quantizer(cfg)
+    grid = quantizer.neighbour_grid()
+    assert grid.shape == (quantizer.codebook_size, quantizer.dim)
+    codes = torch.randint(0, quantizer.codebook_size, (1, 200))
+    distance = (grid[quantizer.near_miss(codes)] - grid[codes]).norm(dim=-1)
+    limit = 1.0 + 1e-5 if name != "vq" else 3.0   # VQ: one nearest-neighbour distance is 1 on average
+    assert (distance > 0).all() and (distance <= limit).all()

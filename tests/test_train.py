@@ -216,10 +216,13 @@ def test_head_base_generated_refines_what_inference_decodes(demos, tmp_path):
     policy = load_policy(run, cfg, meta)
     context = torch.randn(5, 3, cfg.prior.dim)
     teacher = torch.zeros(5, policy.tokenizer.num_tokens, dtype=torch.long)
-    greedy, _ = policy.prior.generate(context, temperature=0.0)
-    assert torch.equal(policy._base_tokens(context, teacher), greedy)
+    teacher_logits = torch.zeros(5, policy.tokenizer.num_tokens, policy.tokenizer.codebook_size)
+    greedy, _, greedy_logits = policy.prior.generate_with_logits(context, temperature=0.0)
+    tokens, logits = policy._base_tokens(context, teacher, teacher_logits)
+    assert torch.equal(tokens, greedy) and torch.equal(logits, greedy_logits)
     policy.cfg.head.base = "teacher"
-    assert torch.equal(policy._base_tokens(context, teacher), teacher)
+    tokens, logits = policy._base_tokens(context, teacher, teacher_logits)
+    assert torch.equal(tokens, teacher) and logits is teacher_logits
 
 
 def test_token_noise_replaces_that_fraction_of_the_heads_base_tokens_with_near_misses(demos, tmp_path):
@@ -347,3 +350,43 @@ def test_a_metaworld_dataset_collected_before_the_settled_reset_is_named(demos, 
     with caplog.at_level(logging.WARNING, logger="arpctl"):
         assert train(old, tmp_path / "then", *one_stage) == 0
     assert f"{old}: collected before" in caplog.text and "collect it again" in caplog.text
+
+
+def test_code_smoothing_and_expected_decoding_train_and_decode_what_they_say(demos, tmp_path):
+    """prior.code_smoothing trains the prior on smoothed targets (its logged CE stays the one-hot one);
+    prior.decode=expected decodes each token's expected code, at inference and for the head's base."""
+    import torch.nn.functional as F
+
+    from arpctl.models.prior import expected_codes
+    from arpctl.train.run_folder import load_policy, read_run_config
+
+    run = tmp_path / "arp"
+    assert train(demos, run, "--tokenizer-epochs", "1", "--policy-epochs", "1", "--steps-per-epoch", "1",
+                 "--set", "prior.code_smoothing=0.5", "--set", "prior.decode=expected") == 0
+    cfg, meta, _ = read_run_config(run)
+    assert (cfg.prior.code_smoothing, cfg.prior.decode) == (0.5, "expected")
+    policy = load_policy(run, cfg, meta).eval()
+    batch = policy._dummy_batch(3)
+    out = policy.predict(batch, greedy=True)
+    _, _, logits = policy.prior.generate_with_logits(policy.context(batch), temperature=0.0)
+    table = policy.tokenizer.quantizer.code_table()
+    torch.testing.assert_close(out["base"], policy.tokenizer.decoder(expected_codes(logits, table), None).float())
+    assert not torch.allclose(out["base"], policy.tokenizer.decode_indices(out["tokens"]).float())
+
+    torch.manual_seed(0)
+    batch["actions"] = torch.rand(3, cfg.tokenizer.horizon, meta.action_dim) * 2 - 1
+    batch["action_is_pad"] = torch.zeros(3, cfg.tokenizer.horizon, dtype=torch.bool)
+    target = policy.tokenizer.tokenize(policy.normalizer.actions(batch["actions"]))
+    logits, _ = policy.prior(policy.context(batch), target)
+    one_hot = F.cross_entropy(logits.float().flatten(0, 1), target.flatten())
+    smoothed = policy._token_loss(logits.float(), target)
+    _, logs = policy.loss(batch, refine_weight=1.0)
+    torch.testing.assert_close(torch.tensor(logs["prior_ce"]), one_hot.detach(), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(torch.tensor(logs["prior_loss"]), smoothed.detach(), atol=1e-4, rtol=1e-4)
+    from arpctl.models.prior import smoothed_code_targets
+    q = smoothed_code_targets(policy.tokenizer.quantizer.neighbour_grid(), target, 0.5)
+    by_hand = -(q * torch.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
+    torch.testing.assert_close(smoothed, by_hand)
+    assert not torch.isclose(smoothed, one_hot)
+    policy.cfg.prior.code_smoothing = 0.0
+    torch.testing.assert_close(policy._token_loss(logits.float(), target), one_hot)

@@ -19,7 +19,7 @@ from arpctl.data.meta import DatasetMeta
 from arpctl.heads import build_head
 from arpctl.models.alignment import Alignment
 from arpctl.models.observation import ObservationEncoder
-from arpctl.models.prior import SkillPrior
+from arpctl.models.prior import SkillPrior, expected_codes, smoothed_code_targets
 from arpctl.models.tokenizer import SkillTokenizer
 from arpctl.util.distributed import mean_over_shards
 
@@ -184,11 +184,24 @@ class ARPPolicy(nn.Module):
         task = self.task_embedding(batch["task_index"]).unsqueeze(1)
         return torch.cat([task, self._obs_tokens(batch).to(task.dtype)], dim=1)
 
-    def _decode(self, tokens: torch.Tensor, batch: dict) -> torch.Tensor:
+    def _decode(self, tokens: torch.Tensor, logits: torch.Tensor | None, batch: dict) -> torch.Tensor:
+        """The chunk of tokens (B,N), or with prior.decode `expected` and logits (B,N,V) given, of
+        each token's expected code under the prior's distribution."""
         obs_emb = None
         if self.decoder_obs_encoder is not None:
             obs_emb = self.decoder_obs_encoder(batch["images"], self.normalizer.states(batch["states"])).visual
+        if self.cfg.prior.decode == "expected" and logits is not None:
+            codes = expected_codes(logits, self.tokenizer.quantizer.code_table())
+            return self.tokenizer.decoder(codes, obs_emb).float()
         return self.tokenizer.decode_indices(tokens, obs_emb=obs_emb).float()
+
+    def _token_loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy against the demo's tokens, one-hot or smoothed over nearby codes."""
+        width = self.cfg.prior.code_smoothing
+        if width <= 0:
+            return F.cross_entropy(logits.flatten(0, 1), target.flatten())
+        soft = smoothed_code_targets(self.tokenizer.quantizer.neighbour_grid(), target, width)
+        return F.cross_entropy(logits.flatten(0, 1), soft.flatten(0, 1))
 
     def train(self, mode: bool = True) -> "ARPPolicy":
         super().train(mode)
@@ -205,32 +218,40 @@ class ARPPolicy(nn.Module):
         context = self.context(batch)
         logits, cond = self.prior(context, target_tokens)
         logits = logits.float()
-        ce = F.cross_entropy(logits.flatten(0, 1), target_tokens.flatten())
+        token_loss = self._token_loss(logits, target_tokens)
         with torch.no_grad():
             # a_base is decoded from the prior's own predictions: teacher-forced argmax, or the
             # greedy generation inference refines (cfg.head.base)
             predicted = logits.argmax(-1)
-            base = self._decode(self._noisy(self._base_tokens(context, predicted)), batch)
+            tokens, base_logits = self._base_tokens(context, predicted, logits)
+            noisy = self._noisy(tokens)
+            # made-up mistakes are decoded as tokens: the prior's distribution did not make them
+            base = self._decode(noisy, base_logits if noisy is tokens else None, batch)
+            ce = (token_loss if self.cfg.prior.code_smoothing <= 0
+                  else F.cross_entropy(logits.flatten(0, 1), target_tokens.flatten()))
         residual = actions - base
         refine, head_logs = self.head.loss(cond.float(), base, residual)
-        loss = ce + refine_weight * self.refine_scale * refine
-        logs = {"prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
+        loss = token_loss + refine_weight * self.refine_scale * refine
+        # prior_loss is the term optimised (smoothed targets), prior_ce the one-hot cross-entropy
+        logs = {"prior_loss": token_loss.item(), "prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
                 "refine_loss": float(refine.detach()), "base_l1": masked_l1(base, actions, batch["action_is_pad"]).item(),
                 **{f"head_{k}": v for k, v in head_logs.items()}}
         return loss, logs
 
-    def _base_tokens(self, context: torch.Tensor, teacher_forced: torch.Tensor) -> torch.Tensor:
+    def _base_tokens(self, context: torch.Tensor, teacher_forced: torch.Tensor, teacher_logits: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tokens (B,N) the head's base is decoded from, and the logits (B,N,V) they came from."""
         mode = self.cfg.head.base
         if mode == "teacher":
-            return teacher_forced
+            return teacher_forced, teacher_logits
         was_training = self.prior.training
         self.prior.eval()  # generation as at inference: no dropout
-        generated, _ = self.prior.generate(context.detach(), temperature=0.0)
+        generated, _, logits = self.prior.generate_with_logits(context.detach(), temperature=0.0)
         self.prior.train(was_training)
         if mode == "generated":
-            return generated
+            return generated, logits
         pick = torch.rand(generated.shape[0], 1, device=generated.device) < 0.5
-        return torch.where(pick, generated, teacher_forced)
+        return torch.where(pick, generated, teacher_forced), torch.where(pick[..., None], logits, teacher_logits)
 
     def _noisy(self, tokens: torch.Tensor) -> torch.Tensor:
         """cfg.head.token_noise of the tokens replaced by a neighbouring code (training only)."""
@@ -246,9 +267,9 @@ class ARPPolicy(nn.Module):
         cfg = self.cfg.prior
         context = self.context(batch)
         temperature = cfg.temperature if cfg.top_k and not greedy else 0.0
-        tokens, cond = self.prior.generate(context, temperature=temperature, top_k=cfg.top_k or None,
-                                           generator=generator)
-        base = self._decode(tokens, batch)
+        tokens, cond, logits = self.prior.generate_with_logits(context, temperature=temperature,
+                                                               top_k=cfg.top_k or None, generator=generator)
+        base = self._decode(tokens, logits, batch)
         refined = base + self.head.sample(cond.float(), base, generator=generator)
         return {"tokens": tokens, "base": base, "refined": refined}
 

@@ -24,6 +24,18 @@ def token_loss(logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor
     return ce, {"token_acc": acc}
 
 
+def smoothed_code_targets(grid: torch.Tensor, tokens: torch.Tensor, width: float) -> torch.Tensor:
+    """Target indices (B,N) -> probabilities (B,N,V): a Gaussian of `width` around each target code,
+    distances measured on `grid` (V, D), the codes placed one neighbour step apart (neighbour_grid)."""
+    squared = (grid[tokens].unsqueeze(-2) - grid).pow(2).sum(-1)
+    return torch.softmax(-squared / (2 * width ** 2), dim=-1)
+
+
+def expected_codes(logits: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """Logits (B,N,V) -> each token's expected code (B,N,D) under softmax(logits); table (V, D)."""
+    return torch.softmax(logits.float(), dim=-1) @ table
+
+
 def sample_logits(logits: torch.Tensor, temperature: float, top_k: int | None,
                   generator: torch.Generator | None) -> torch.Tensor:
     """One token per row of logits (B,V): greedy at temperature 0, else top-k + temperature sampling.
@@ -98,13 +110,22 @@ class SkillPrior(nn.Module):
         without it the whole sequence is re-run for every token (kept to check the cache against).
         Call in eval mode: with dropout active the two paths draw different masks.
         """
+        tokens, cond, _ = self.generate_with_logits(context, temperature, top_k, generator, use_cache)
+        return tokens, cond
+
+    @torch.no_grad()
+    def generate_with_logits(self, context: torch.Tensor, temperature: float = 1.0, top_k: int | None = None,
+                             generator: torch.Generator | None = None, use_cache: bool = True
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`generate`, plus the logits (B,N,V) each token was drawn from (for expected-code decoding)."""
         lc = self._check_context(context)
         prefix = self._prefix(context)
         cache = KVCache() if use_cache else None
         h = self._run(prefix, 0, cache)
         cond = h[:, -1]
         tokens = torch.empty(context.shape[0], self.num_tokens, dtype=torch.long, device=context.device)
-        tokens[:, 0] = sample_logits(self.out(cond), temperature, top_k, generator)
+        logits = [self.out(cond).float()]
+        tokens[:, 0] = sample_logits(logits[0], temperature, top_k, generator)
         for i in range(1, self.num_tokens):
             if use_cache:
                 step = self.token_emb(tokens[:, i - 1:i])
@@ -112,5 +133,6 @@ class SkillPrior(nn.Module):
             else:
                 x = torch.cat([prefix, self.token_emb(tokens[:, :i])], dim=1)
                 last = self._run(x, 0, None)[:, -1]
-            tokens[:, i] = sample_logits(self.out(last), temperature, top_k, generator)
-        return tokens, cond
+            logits.append(self.out(last).float())
+            tokens[:, i] = sample_logits(logits[-1], temperature, top_k, generator)
+        return tokens, cond, torch.stack(logits, dim=1)

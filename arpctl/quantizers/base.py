@@ -40,6 +40,18 @@ class Quantizer(nn.Module):
         unseen observation (measured with FSQ: 79% of its wrong tokens were one level off)."""
         raise NotImplementedError
 
+    def code_table(self) -> torch.Tensor:
+        """(codebook_size, dim) float32: every code's vector, as decode_indices gives it."""
+        return self.decode_indices(torch.arange(self.codebook_size, device=self._device()))
+
+    def neighbour_grid(self) -> torch.Tensor:
+        """(codebook_size, dim): the codes placed so that a neighbouring code (one near_miss away) lies
+        about 1 apart. The prior's code smoothing measures how far a code is from the target in it."""
+        raise NotImplementedError
+
+    def _device(self) -> torch.device:
+        return next(iter(self.buffers())).device
+
     def _check_latent(self, latent: torch.Tensor) -> torch.Tensor:
         if latent.ndim != 3 or latent.shape[-1] != self.dim:
             raise UsageError(f"{type(self).__name__}: expected a latent of shape (B, N, {self.dim}), "

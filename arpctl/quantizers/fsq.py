@@ -56,6 +56,10 @@ class FSQ(Quantizer):
         digits = (indices.long()[..., None] // self.basis) % self.levels.long()
         return (digits.float() - self.half_width) / self.half_width
 
+    def neighbour_grid(self) -> torch.Tensor:
+        """The digits themselves: one level up or down is 1 apart in every dimension."""
+        return self.code_table() * self.half_width
+
     def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
         """One random dimension moved one level up or down (down at the top level, up at the bottom)."""
         levels = self.levels.long()

@@ -53,6 +53,10 @@ class LFQ(Quantizer):
         bits = (indices.long()[..., None] // self.bit_values) % 2
         return bits.float() * 2 - 1
 
+    def neighbour_grid(self) -> torch.Tensor:
+        """Bits of 0 / 1: one flipped bit is 1 apart."""
+        return self.all_codes / 2
+
     def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
         """One random bit flipped."""
         bit = self.bit_values[torch.randint(0, self.dim, indices.shape, device=indices.device)]

@@ -77,6 +77,18 @@ class VQ(Quantizer):
     NEIGHBOURS = 4
 
     @torch.no_grad()
+    def neighbour_grid(self) -> torch.Tensor:
+        """The codebook scaled by its mean nearest-neighbour distance (cached as _nearest_codes is)."""
+        cached = getattr(self, "_grid", None)
+        if cached is None or not torch.equal(cached[0], self.codebook):
+            distances = squared_distances(self.codebook, self.codebook)
+            distances.fill_diagonal_(float("inf"))
+            scale = distances.min(dim=1).values.sqrt().mean().clamp_min(1e-8)
+            cached = (self.codebook.clone(), self.codebook / scale)
+            self._grid = cached
+        return cached[1]
+
+    @torch.no_grad()
     def near_miss(self, indices: torch.Tensor) -> torch.Tensor:
         """One of the code's NEIGHBOURS nearest other codes (Euclidean), at random."""
         nearest = self._nearest_codes()

@@ -78,6 +78,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--flow-steps", type=int, help="flow-matching Euler steps [10]")
     s2.add_argument("--lambda-k", type=float, help="slope k of lambda(n) = 1/(1+exp(-k(n-t0))) [1.0]")
     s2.add_argument("--lambda-t0", type=float, help="midpoint t0 (epochs) of lambda(n) [5]")
+    s2.add_argument("--code-smoothing", type=float,
+                    help="the prior's target: a Gaussian this wide (in neighbouring-code steps) around the demo's "
+                         "code, so a code one level off counts as nearly right; 0 = one-hot [0.5]")
+    s2.add_argument("--decode", choices=["argmax", "expected"],
+                    help="decode the chunk from the generated codes, or from each token's expected code under "
+                         "the prior [expected]")
     s2.add_argument("--top-k", type=int, help="sample tokens from the top k; 0 = greedy [0]")
     s2.add_argument("--temperature", type=float, help="sampling temperature [1.0]")
     s2.add_argument("--policy-epochs", type=int, help="[300]")
