@@ -22,7 +22,6 @@ from arpctl.models.policy import ARPPolicy, SkillModel
 
 HEADS = [("none", {}), ("mlp", {}), ("irh", {"irh_steps": 2}), ("ddpm", {"ddpm_infer_steps": 100}),
          ("flow", {"flow_steps": 10})]
-# the default decodes each token's expected code (prior.decode); ARP with argmax codes is timed beside it
 
 
 def make_policy(head: str, overrides: dict, image_size: int, prior: dict | None = None) -> ARPPolicy:
@@ -89,6 +88,7 @@ def main() -> None:
         for head, overrides in HEADS:
             label = {"irh": "irh-2", "ddpm": "ddpm-100", "flow": "flow-10"}.get(head, head)
             results[label] = profile(make_policy(head, overrides, size), repeats)
+        # the default decodes each token's expected code (prior.decode); ARP with argmax codes beside it
         results["irh-2-argmax"] = profile(make_policy("irh", {"irh_steps": 2}, size, prior={"decode": "argmax"}),
                                           repeats)
         arp = results["irh-2"]["step"]["median_ms"]

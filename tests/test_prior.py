@@ -137,7 +137,8 @@ def test_smoothed_code_targets_weigh_codes_by_their_distance_on_the_neighbour_gr
     digits = (torch.arange(15)[:, None] // fsq.basis) % fsq.levels.long()
     steps = (digits - digits[7]).abs().sum(-1)
     # one level off in one dimension: exp(-1 / (2 * 0.25)) of the target's weight; two off: exp(-4)
-    torch.testing.assert_close(q[steps == 1] / q[7], torch.full(((steps == 1).sum(),), float(torch.exp(torch.tensor(-2.0)))))
+    ratio = q[steps == 1] / q[7]
+    torch.testing.assert_close(ratio, torch.full_like(ratio, float(torch.exp(torch.tensor(-2.0)))))
     assert q.argmax() == 7 and (q[steps == 2] < q[steps == 1].min()).all()
     # a narrow width is the one-hot target
     assert smoothed_code_targets(grid, target, width=1e-3)[0, 0, 7] > 1 - 1e-6

@@ -357,7 +357,7 @@ def test_code_smoothing_and_expected_decoding_train_and_decode_what_they_say(dem
     prior.decode=expected decodes each token's expected code, at inference and for the head's base."""
     import torch.nn.functional as F
 
-    from arpctl.models.prior import expected_codes
+    from arpctl.models.prior import expected_codes, smoothed_code_targets
     from arpctl.train.run_folder import load_policy, read_run_config
 
     run = tmp_path / "arp"
@@ -378,15 +378,13 @@ def test_code_smoothing_and_expected_decoding_train_and_decode_what_they_say(dem
     batch["action_is_pad"] = torch.zeros(3, cfg.tokenizer.horizon, dtype=torch.bool)
     target = policy.tokenizer.tokenize(policy.normalizer.actions(batch["actions"]))
     logits, _ = policy.prior(policy.context(batch), target)
-    one_hot = F.cross_entropy(logits.float().flatten(0, 1), target.flatten())
-    smoothed = policy._token_loss(logits.float(), target)
-    _, logs = policy.loss(batch, refine_weight=1.0)
-    torch.testing.assert_close(torch.tensor(logs["prior_ce"]), one_hot.detach(), atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(torch.tensor(logs["prior_loss"]), smoothed.detach(), atol=1e-4, rtol=1e-4)
-    from arpctl.models.prior import smoothed_code_targets
+    one_hot = F.cross_entropy(logits.float().flatten(0, 1), target.flatten()).detach()
     q = smoothed_code_targets(policy.tokenizer.quantizer.neighbour_grid(), target, 0.5)
-    by_hand = -(q * torch.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
-    torch.testing.assert_close(smoothed, by_hand)
+    smoothed = -(q * torch.log_softmax(logits.float(), dim=-1)).sum(-1).mean().detach()
+    _, logs = policy.loss(batch, refine_weight=1.0)
+    torch.testing.assert_close(torch.tensor(logs["prior_ce"]), one_hot, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(torch.tensor(logs["prior_loss"]), smoothed, atol=1e-4, rtol=1e-4)
     assert not torch.isclose(smoothed, one_hot)
     policy.cfg.prior.code_smoothing = 0.0
-    torch.testing.assert_close(policy._token_loss(logits.float(), target), one_hot)
+    _, logs = policy.loss(batch, refine_weight=1.0)
+    torch.testing.assert_close(torch.tensor(logs["prior_loss"]), one_hot, atol=1e-4, rtol=1e-4)

@@ -12,14 +12,13 @@ import copy
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from arpctl.config import RunConfig
 from arpctl.data.meta import DatasetMeta
 from arpctl.heads import build_head
 from arpctl.models.alignment import Alignment
 from arpctl.models.observation import ObservationEncoder
-from arpctl.models.prior import SkillPrior, expected_codes, smoothed_code_targets
+from arpctl.models.prior import SkillPrior, expected_codes, smoothed_token_loss, token_loss
 from arpctl.models.tokenizer import SkillTokenizer
 from arpctl.util.distributed import mean_over_shards
 
@@ -195,14 +194,6 @@ class ARPPolicy(nn.Module):
             return self.tokenizer.decoder(codes, obs_emb).float()
         return self.tokenizer.decode_indices(tokens, obs_emb=obs_emb).float()
 
-    def _token_loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """Cross-entropy against the demo's tokens, one-hot or smoothed over nearby codes."""
-        width = self.cfg.prior.code_smoothing
-        if width <= 0:
-            return F.cross_entropy(logits.flatten(0, 1), target.flatten())
-        soft = smoothed_code_targets(self.tokenizer.quantizer.neighbour_grid(), target, width)
-        return F.cross_entropy(logits.flatten(0, 1), soft.flatten(0, 1))
-
     def train(self, mode: bool = True) -> "ARPPolicy":
         super().train(mode)
         # frozen parts stay in eval mode (no dropout, no VQ codebook updates, no augmentation)
@@ -218,22 +209,23 @@ class ARPPolicy(nn.Module):
         context = self.context(batch)
         logits, cond = self.prior(context, target_tokens)
         logits = logits.float()
-        token_loss = self._token_loss(logits, target_tokens)
+        ce, token_logs = token_loss(logits, target_tokens)
+        width = self.cfg.prior.code_smoothing
+        prior_loss = ce if width <= 0 else smoothed_token_loss(
+            logits, target_tokens, self.tokenizer.quantizer.neighbour_grid(), width)
         with torch.no_grad():
             # a_base is decoded from the prior's own predictions: teacher-forced argmax, or the
             # greedy generation inference refines (cfg.head.base)
             predicted = logits.argmax(-1)
             tokens, base_logits = self._base_tokens(context, predicted, logits)
-            noisy = self._noisy(tokens)
-            # made-up mistakes are decoded as tokens: the prior's distribution did not make them
-            base = self._decode(noisy, base_logits if noisy is tokens else None, batch)
-            ce = (token_loss if self.cfg.prior.code_smoothing <= 0
-                  else F.cross_entropy(logits.flatten(0, 1), target_tokens.flatten()))
+            # made-up mistakes (token noise) are decoded as tokens: the prior's distribution did not make them
+            noiseless = self.cfg.head.token_noise <= 0
+            base = self._decode(self._noisy(tokens), base_logits if noiseless else None, batch)
         residual = actions - base
         refine, head_logs = self.head.loss(cond.float(), base, residual)
-        loss = token_loss + refine_weight * self.refine_scale * refine
+        loss = prior_loss + refine_weight * self.refine_scale * refine
         # prior_loss is the term optimised (smoothed targets), prior_ce the one-hot cross-entropy
-        logs = {"prior_loss": token_loss.item(), "prior_ce": ce.item(), "token_acc": (predicted == target_tokens).float().mean().item(),
+        logs = {"prior_loss": prior_loss.item(), "prior_ce": ce.item(), "token_acc": token_logs["token_acc"],
                 "refine_loss": float(refine.detach()), "base_l1": masked_l1(base, actions, batch["action_is_pad"]).item(),
                 **{f"head_{k}": v for k, v in head_logs.items()}}
         return loss, logs

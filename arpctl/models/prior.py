@@ -31,6 +31,12 @@ def smoothed_code_targets(grid: torch.Tensor, tokens: torch.Tensor, width: float
     return torch.softmax(-squared / (2 * width ** 2), dim=-1)
 
 
+def smoothed_token_loss(logits: torch.Tensor, tokens: torch.Tensor, grid: torch.Tensor, width: float) -> torch.Tensor:
+    """Cross-entropy of logits (B,N,V) against `smoothed_code_targets` around tokens (B,N)."""
+    soft = smoothed_code_targets(grid, tokens, width)
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), soft.reshape(-1, soft.shape[-1]))
+
+
 def expected_codes(logits: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
     """Logits (B,N,V) -> each token's expected code (B,N,D) under softmax(logits); table (V, D)."""
     return torch.softmax(logits.float(), dim=-1) @ table
