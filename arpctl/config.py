@@ -267,6 +267,9 @@ class HeadConfig:
     # clipping see the per-token scale. "mean" (0.1.0): both per element, which gave the head 1/16
     # of the paper's weight (H=32, d=4, N=8) and left the shared encoder trained by the tokens alone.
     reduction: str = "chunk"          # chunk | mean
+    # The irh and mlp heads' error on the residual: the paper's squared error, or the absolute error
+    # ACT and the BC baseline regress with. ddpm and flow keep the squared error their samplers assume.
+    loss: str = "mse"                 # mse | l1
 
     SECTION: ClassVar[str] = "head"
     RANGES: ClassVar[dict] = {
@@ -274,7 +277,7 @@ class HeadConfig:
         "irh_steps": POSITIVE, "rho_fix": FRACTION, "sigma": ABOVE_ZERO, "step_weights": Choice(("uniform", "mip")),
         "ddpm_train_steps": POSITIVE, "ddpm_infer_steps": POSITIVE, "flow_steps": POSITIVE,
         "lambda_k": Range(0.0), "lambda_t0": Range(), "base": Choice(("teacher", "generated", "mixed")),
-        "token_noise": FRACTION, "reduction": Choice(("chunk", "mean")),
+        "token_noise": FRACTION, "reduction": Choice(("chunk", "mean")), "loss": Choice(("mse", "l1")),
     }
 
     def validate(self) -> None:
@@ -453,6 +456,7 @@ FLAGS = {
     "ddpm_steps": ("head", "ddpm_infer_steps"), "flow_steps": ("head", "flow_steps"),
     "lambda_k": ("head", "lambda_k"), "lambda_t0": ("head", "lambda_t0"), "head_base": ("head", "base"),
     "token_noise": ("head", "token_noise"), "refine_reduction": ("head", "reduction"),
+    "refine_loss": ("head", "loss"),
     "top_k": ("prior", "top_k"), "temperature": ("prior", "temperature"),
     "code_smoothing": ("prior", "code_smoothing"), "decode": ("prior", "decode"),
     "state_dropout": ("vision", "state_dropout"),

@@ -17,8 +17,8 @@ Goals: ARP beats BC on every task, by 10 points on average; the paper's Easy (91
 
 With `--work W` a finished cell leaves `W/cell-POLICY-TASK-seedN.json`, and a later run with the same
 W and budget reads it instead of training again, so an interrupted benchmark picks up where it stopped.
-With `-- --tokenizer-from W0/run-arp-T-seed0` (Stage II on an earlier run's tokenizer) W must hold a copy of
-W0's data folders: collected again, the same demos are another dataset to train (their provenance's time differs).
+With `-- --tokenizer-from W0/run-arp-T-seed0` (Stage II on an earlier run's tokenizer) W may be a new folder:
+the same demos collected again are the same dataset (a dataset's fingerprint leaves out when it was written).
 `--cells` prints the same summary from cell records alone (cells of different runs, e.g. ones trained one
 task at a time with their own `-- ...` flags), training nothing; each record's run folder must still exist.
 """

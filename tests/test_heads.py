@@ -142,6 +142,27 @@ def test_irh_two_step_loss_is_algorithm_1(weights, w0, w1):
     torch.testing.assert_close(head.sample(cond, base), d1)
 
 
+def test_the_l1_option_trains_irh_and_mlp_on_the_absolute_error_of_the_same_passes():
+    cond, base, da = fixed_batch()
+    eps = torch.randn(da.shape, generator=torch.Generator().manual_seed(5))
+    irh = perturbed(make("irh", irh_steps=2, rho_fix=0.9, loss="l1"))
+
+    def R(x, rho):
+        return irh.net(irh.net.embed_context(cond, base), x, torch.tensor([rho]))
+
+    by_hand = 0.5 * (R(torch.zeros_like(da), 0.0) - da).abs().mean() + 0.5 * (R(da + 0.1 * eps, 0.9) - da).abs().mean()
+    loss, logs = irh.loss(cond, base, da, noise=eps)
+    torch.testing.assert_close(loss, by_hand)
+    assert set(logs) == {"irh_l1_step0", "irh_l1_step1"}
+    mlp = perturbed(make("mlp", loss="l1"))
+    pred = mlp.sample(cond, base)
+    loss, logs = mlp.loss(cond, base, da)
+    torch.testing.assert_close(loss, (pred - da).abs().mean())
+    assert not torch.allclose(loss, (pred - da).pow(2).mean()) and set(logs) == {"refine_l1"}
+    with pytest.raises(UsageError, match="head.loss"):
+        HeadConfig(loss="huber").validate()
+
+
 def test_irh_noise_reaches_the_loss_and_one_step_is_plain_regression():
     head = perturbed(make("irh", irh_steps=2))
     cond, base, da = fixed_batch()

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from arpctl.cli import main
+from arpctl.data.fingerprint import dataset_fingerprint, dataset_fingerprints
 from arpctl.train.run_guard import LOCK
 from arpctl.util.fsutil import try_lock
 from cli_checks import one_error_line
@@ -65,6 +66,38 @@ def test_a_run_refuses_another_dataset_of_the_same_shape(two_datasets, tokenizer
     moved = tmp_path / "a-copy"
     shutil.copytree(a, moved)
     assert train(moved, run, "--stage", "tokenizer", "--resume") == 0
+
+
+def written_again(dataset: Path, out: Path, **changes) -> Path:
+    """A copy whose provenance differs as a second write of the same demos does (its `created`
+    time; measured: every other file of two collections with one seed is byte-identical), plus `changes`."""
+    shutil.copytree(dataset, out)
+    provenance = out / "meta" / "arpctl_provenance.json"
+    doc = json.loads(provenance.read_text())
+    assert "created" in doc
+    provenance.write_text(json.dumps({**doc, "created": "2031-01-01T00:00:00Z", **changes}))
+    return out
+
+
+def test_the_same_data_written_again_is_the_same_dataset_and_older_runs_still_match(two_datasets, tokenizer_run,
+                                                                                   tmp_path, capsys):
+    a = two_datasets[0]
+    again = written_again(a, tmp_path / "a-again")
+    assert dataset_fingerprint(again) == dataset_fingerprint(a)
+    assert dataset_fingerprints(again)[1] != dataset_fingerprints(a)[1]  # the old fingerprint hashed the time
+    assert train(again, tmp_path / "reuse", "--stage", "policy", "--tokenizer-from", str(tokenizer_run)) == 0
+    other = written_again(a, tmp_path / "a-other-source", sources=["somewhere else"])
+    assert train(other, tmp_path / "refused", "--stage", "policy", "--tokenizer-from", str(tokenizer_run)) == 1
+    assert "not the dataset" in one_error_line(capsys) and not (tmp_path / "refused").exists()
+    # a run written before stored the fingerprint with the time: it resumes on its own data only
+    old = tmp_path / "old"
+    shutil.copytree(tokenizer_run, old)
+    unfinish(old, "tokenizer")
+    doc = json.loads((old / "config.json").read_text())
+    (old / "config.json").write_text(json.dumps({**doc, "dataset_fingerprint": dataset_fingerprints(a)[1]}))
+    assert train(again, old, "--stage", "tokenizer", "--resume") == 1
+    assert "not the dataset" in one_error_line(capsys)
+    assert train(a, old, "--stage", "tokenizer", "--resume") == 0
 
 
 def test_one_writer_at_a_time(two_datasets, tokenizer_run, tmp_path, capsys):

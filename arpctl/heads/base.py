@@ -11,6 +11,7 @@ import math
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 TIME_FEATURES = 32  # sinusoidal features of the step / diffusion time
 
@@ -90,3 +91,8 @@ class RefinementHead(nn.Module):
 def gaussian_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
     return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
+
+
+def residual_error(kind: str):
+    """The regression error a residual head trains with (HeadConfig.loss): mse or l1, as f(pred, target)."""
+    return F.l1_loss if kind == "l1" else F.mse_loss

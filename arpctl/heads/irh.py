@@ -5,7 +5,7 @@ MLP regression R(0, 0, C); k = 2: 0 and rho_fix, Algorithm 1 exactly).
 
 Training, with one eps ~ N(0, I) per sample shared by every step (all steps lie on one noise path):
   x_0 = 0,  x_i = da + (1 - rho_i) * sigma * eps  (i > 0)
-  loss = sum_i w_i * mean ||R(x_i, rho_i, C) - da||^2
+  loss = sum_i w_i * mean ||R(x_i, rho_i, C) - da||^2   (head.loss l1: the mean absolute error)
 Inference, exactly k deterministic passes: d_0 = R(0, 0, C), d_i = R(d_{i-1}, rho_i, C).
 
 Step weights: "uniform" w_i = 1/k. "mip" follows MIP (t* = rho_fix): for k = 2, w_0 = 1/t*^2 and
@@ -18,11 +18,10 @@ w_i = 1 / (rho_{i+1} - rho_i)^2 with rho_k = 1, normalised.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from arpctl.config import HeadConfig
 from arpctl.util.errors import UsageError
-from arpctl.heads.base import RefinementHead, ResidualNet, gaussian_like
+from arpctl.heads.base import RefinementHead, ResidualNet, gaussian_like, residual_error
 
 
 def irh_times(steps: int, rho_fix: float) -> list[float]:
@@ -56,6 +55,8 @@ class IterativeResidualHead(RefinementHead):
         self.weights = irh_step_weights(times, cfg.step_weights)
         self.noise_scales = [(1.0 - rho) * cfg.sigma for rho in times]
         self.register_buffer("times", torch.tensor(times), persistent=False)
+        self.loss_name = cfg.loss
+        self.error = residual_error(cfg.loss)
         self.net = ResidualNet(cond_dim, horizon, action_dim, cfg.hidden, cfg.layers,
                                with_input=True, with_time=True)
 
@@ -73,9 +74,9 @@ class IterativeResidualHead(RefinementHead):
         logs: dict[str, float] = {}
         for i, (weight, scale) in enumerate(zip(self.weights, self.noise_scales)):
             x = torch.zeros_like(residual) if i == 0 else residual + scale * eps
-            mse = F.mse_loss(self.net(context, x, self.times[i:i + 1]), residual)
-            total = total + weight * mse
-            logs[f"irh_mse_step{i}"] = mse.item()
+            error = self.error(self.net(context, x, self.times[i:i + 1]), residual)
+            total = total + weight * error
+            logs[f"irh_{self.loss_name}_step{i}"] = error.item()
         return total, logs
 
     def sample(self, cond: torch.Tensor, base: torch.Tensor,

@@ -94,7 +94,7 @@ def _check_out(run_dir: Path, args) -> None:
                          "or give --tokenizer-from RUN)")
 
 
-def _prepare_run_dir(folder: RunFolder, args, cfg: RunConfig, meta, fingerprint: str) -> None:
+def _prepare_run_dir(folder: RunFolder, args, cfg: RunConfig, meta, fingerprints: tuple[str, ...]) -> None:
     """Under the lock: reuse (--resume, --stage policy) or replace (--force) the run, or start it."""
     run_dir = folder.dir
     _check_out(run_dir, args)
@@ -109,7 +109,7 @@ def _prepare_run_dir(folder: RunFolder, args, cfg: RunConfig, meta, fingerprint:
     if saved_meta.action_dim != meta.action_dim:
         raise ArpctlError(f"{cfg.dataset}: action dimension {meta.action_dim} does not match the run's "
                           f"{saved_meta.action_dim} ({run_dir})")
-    check_same_dataset(run_dir, doc, fingerprint, cfg.dataset, "--resume" if args.resume else "--stage policy")
+    check_same_dataset(run_dir, doc, fingerprints, cfg.dataset, "--resume" if args.resume else "--stage policy")
     # on top of a finished tokenizer only Stage I must agree; a resumed run must agree in full
     sections = STAGE_ONE_SECTIONS if on_top and not args.resume else tuple(doc["config"])
     diffs = _config_differences({k: v for k, v in doc["config"].items() if k in sections},
@@ -137,12 +137,12 @@ def _check_models_build(cfg: RunConfig, meta) -> None:
         build_policy(cfg, meta, skill)
 
 
-def _check_tokenizer_source(source: Path, cfg: RunConfig, fingerprint: str) -> None:
+def _check_tokenizer_source(source: Path, cfg: RunConfig, fingerprints: tuple[str, ...]) -> None:
     """--tokenizer-from: a finished Stage I, with this run's Stage I options, on this dataset."""
     src_cfg, _, doc = read_run_config(source)
     if not stage_done(source, "tokenizer"):
         raise ArpctlError(f"--tokenizer-from {source}: its tokenizer stage is not finished")
-    check_same_dataset(source, doc, fingerprint, cfg.dataset, "--tokenizer-from")
+    check_same_dataset(source, doc, fingerprints, cfg.dataset, "--tokenizer-from")
     mine = to_dict(cfg)
     diffs = _config_differences({k: doc["config"][k] for k in STAGE_ONE_SECTIONS},
                                 {k: mine[k] for k in STAGE_ONE_SECTIONS})
@@ -205,7 +205,7 @@ def train_from_args(args: argparse.Namespace, make_evaluator: EvaluatorFactory) 
 
 
 def _train(args, cfg: RunConfig, run_dir: Path, runtime, make_evaluator: EvaluatorFactory) -> int:
-    from arpctl.data.fingerprint import dataset_fingerprint
+    from arpctl.data.fingerprint import dataset_fingerprints
     from arpctl.data.meta import DatasetMeta
     from arpctl.train.distributed import barrier, on_main
     from arpctl.train.loop import split_episodes, train_tokenizer
@@ -222,20 +222,20 @@ def _train(args, cfg: RunConfig, run_dir: Path, runtime, make_evaluator: Evaluat
     progress = not args.no_progress and ranks.main
 
     def check_sources():
-        fingerprint = dataset_fingerprint(cfg.dataset)
+        fingerprints = dataset_fingerprints(cfg.dataset)  # a run stores the first, a check accepts either
         if args.tokenizer_from:
-            _check_tokenizer_source(Path(args.tokenizer_from), cfg, fingerprint)
-        return fingerprint
+            _check_tokenizer_source(Path(args.tokenizer_from), cfg, fingerprints)
+        return fingerprints
 
     # rank 0 evaluates (and writes eval.jsonl) while the others wait at the epoch's barrier
     evaluator = on_main(ranks, lambda: make_evaluator(run_dir, cfg, meta, progress)
                         if cfg.stage in ("policy", "all") else None, device)
-    fingerprint = on_main(ranks, check_sources, device)
+    fingerprints = on_main(ranks, check_sources, device)
 
     def start(stack: contextlib.ExitStack) -> None:
         folder = stack.enter_context(RunFolder(run_dir))  # rank 0 holds the lock to the end
-        _prepare_run_dir(folder, args, cfg, meta, fingerprint)
-        _write_config(run_dir, cfg, meta, fingerprint)
+        _prepare_run_dir(folder, args, cfg, meta, fingerprints)
+        _write_config(run_dir, cfg, meta, fingerprints[0])
         if args.tokenizer_from:
             _copy_tokenizer(Path(args.tokenizer_from), run_dir)
 

@@ -74,6 +74,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--refine-reduction", choices=["chunk", "mean"],
                     help="the head's loss against the prior's: chunk, the paper's per-chunk sums (squared "
                          "error over H x d actions, cross-entropy over N tokens), or per-element means [chunk]")
+    s2.add_argument("--refine-loss", choices=["mse", "l1"],
+                    help="the irh and mlp heads' error on the residual: squared (the paper's) or absolute "
+                         "(the BC baseline's); ddpm and flow keep the squared error [mse]")
     s2.add_argument("--ddpm-steps", type=int, help="DDPM inference steps [100]")
     s2.add_argument("--flow-steps", type=int, help="flow-matching Euler steps [10]")
     s2.add_argument("--lambda-k", type=float, help="slope k of lambda(n) = 1/(1+exp(-k(n-t0))) [1.0]")

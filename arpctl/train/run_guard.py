@@ -113,13 +113,14 @@ class RunFolder:
                 entry.unlink()
 
 
-def check_same_dataset(run_dir: Path, doc: dict, fingerprint: str, dataset: str, why: str) -> None:
-    """The run (its config.json document `doc`) must have been trained on this dataset."""
+def check_same_dataset(run_dir: Path, doc: dict, fingerprints: tuple[str, ...], dataset: str, why: str) -> None:
+    """The run (its config.json document `doc`) must have been trained on this dataset: the fingerprint
+    it stored is one of the dataset's (data/fingerprint.py: today's, or the one older runs stored)."""
     saved = doc.get(FINGERPRINT)
     if saved is None:
         log.warning("%s: recorded no dataset fingerprint (made by arpctl %s); cannot check that %s is its dataset",
                     run_dir, doc.get("arpctl_version", "?"), dataset)
         return
-    if saved != fingerprint:
+    if saved not in fingerprints:
         raise ArpctlError(f"{dataset}: not the dataset {run_dir} was trained on ({why}: its files differ from "
                           f"the ones fingerprinted in {run_dir / 'config.json'}); use that dataset, or another --out")
