@@ -255,9 +255,13 @@ class HeadConfig:
     flow_steps: int = 10
     lambda_k: float = 1.0             # logistic warm-up lambda(n) = 1/(1+exp(-k(n-t0)))
     lambda_t0: float = 5.0
-    # the base chunk the head learns to refine: decoded from the teacher-forced argmax tokens, from
-    # greedily generated tokens (the base it refines at inference), or half of each per batch
-    base: str = "teacher"             # teacher | generated | mixed
+    # the base chunk the head learns to refine: decoded from the teacher-forced predictions, from the
+    # greedy generation it refines at inference, or half of each per batch. With 10 demos the
+    # teacher-forced base on the training demos is 2-5x closer than on unseen ones (the prior knows
+    # every previous token), so the head learnt to fix small errors and left the large ones alone
+    # (reach held out: refined 0.071 L1 against a base of 0.070). Generated, same Stage I, data and
+    # seed: sweep-into 53% against 29%, assembly 76% against 62%, reach 31% against 27% (CHANGELOG)
+    base: str = "generated"           # teacher | generated | mixed
     # the fraction of those base tokens replaced by a neighbouring code (Quantizer.near_miss), so the
     # head also learns to correct the near-miss tokens the prior predicts on unseen observations
     token_noise: float = 0.0
@@ -288,7 +292,9 @@ class HeadConfig:
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """A config written before `reduction` existed trained with per-element means: it resumes so."""
+        """A config written before `reduction` existed trained with per-element means, and one written
+        before `base` on teacher-forced bases: each resumes so."""
+        data = {"base": "teacher", **data}
         return data if "reduction" in data else {**data, "reduction": "mean"}
 
 

@@ -7,7 +7,8 @@ prior, IRH head over a frozen tokenizer), batch 64 of 64 px Meta-World-shaped sa
 bfloat16), AdamW and gradient clipping as in arpctl/train/loop.py. The inputs are random: a step's
 cost does not depend on what the pixels show. "before" is the same model (same weights) with
 torch's stock nn.Mish in the tokenizer and torch's default (foreach) AdamW. The variants are timed
-in alternating rounds (median), so a neighbour's load hits both alike.
+in alternating rounds (median), so a neighbour's load hits both alike. `stage2_head_base` times the
+Stage II step with the head's base from greedy generation (the default) against the teacher-forced one.
 
   python benchmarks/step_speed.py [--quick] [--threads 1]
 """
@@ -15,6 +16,7 @@ in alternating rounds (median), so a neighbour's load hits both alike.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import statistics
 import sys
@@ -109,7 +111,22 @@ def measure(warmup: int, rounds: int, steps_per_round: int) -> dict:
                       "speedup": round(medians["before"] / medians["now"], 3),
                       **{f"{name}_median_optimizer_step_ms": round(1000 * t, 2) for name, t in optimizer.items()},
                       "steps_timed": len(runs["now"].times)}
+    out["stage2_head_base"] = head_base_cost(cfg, meta, warmup, rounds, steps_per_round)
     return out
+
+
+def head_base_cost(cfg: RunConfig, meta: DatasetMeta, warmup: int, rounds: int, steps_per_round: int) -> dict:
+    """The generation the default head base runs each step (no gradient), against teacher forcing."""
+    teacher = copy.deepcopy(cfg)
+    teacher.head.base = "teacher"
+    generated = copy.deepcopy(cfg)
+    generated.head.base = "generated"
+    runs = {"teacher": Step("stage2", False, teacher, meta), "generated": Step("stage2", False, generated, meta)}
+    alternate(runs, warmup, rounds, steps_per_round)
+    medians = {name: statistics.median(run.times) for name, run in runs.items()}
+    return {**{f"{name}_median_step_ms": round(1000 * t, 1) for name, t in medians.items()},
+            "generated_over_teacher": round(medians["generated"] / medians["teacher"], 3),
+            "steps_timed": len(runs["generated"].times)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -256,3 +256,6 @@ def test_a_config_written_before_the_reduction_option_keeps_per_element_means():
     assert HeadConfig.upgrade({"name": "irh"})["reduction"] == "mean"
     assert HeadConfig.upgrade({"name": "irh", "reduction": "chunk"})["reduction"] == "chunk"
     assert HeadConfig().reduction == "chunk"
+    assert HeadConfig.upgrade({"name": "irh"})["base"] == "teacher"
+    assert HeadConfig.upgrade({"name": "irh", "base": "mixed"})["base"] == "mixed"
+    assert HeadConfig().base == "generated"

@@ -66,8 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--irh-steps", type=int, help="IRH refinement steps k [2]")
     s2.add_argument("--rho-fix", type=float, help="IRH fixed refinement step [0.9]")
     s2.add_argument("--head-base", choices=["teacher", "generated", "mixed"],
-                    help="the base chunk the head trains on: from teacher-forced argmax tokens, from generated "
-                         "tokens (as at inference), or half of each [teacher]")
+                    help="the base chunk the head trains on: from teacher-forced predictions, from greedily "
+                         "generated tokens (as at inference), or half of each [generated]")
     s2.add_argument("--token-noise", type=float,
                     help="fraction of the head's base tokens replaced by a neighbouring code in training, so it "
                          "learns to correct the prior's near misses [0]")
