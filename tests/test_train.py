@@ -223,6 +223,10 @@ def test_head_base_generated_refines_what_inference_decodes(demos, tmp_path):
     policy.cfg.head.base = "teacher"
     tokens, logits = policy._base_tokens(context, teacher, teacher_logits)
     assert torch.equal(tokens, teacher) and logits is teacher_logits
+    # with no head nothing learns from the base, so no generation is run for it
+    policy.cfg.head.base, policy.cfg.head.name = "generated", "none"
+    tokens, logits = policy._base_tokens(context, teacher, teacher_logits)
+    assert torch.equal(tokens, teacher) and logits is teacher_logits
 
 
 def test_token_noise_replaces_that_fraction_of_the_heads_base_tokens_with_near_misses(demos, tmp_path):

@@ -92,7 +92,6 @@ def gaussian_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.T
     return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
 
 
-
 def residual_error(kind: str):
     """The regression error a residual head trains with (HeadConfig.loss): mse or l1, as f(pred, target)."""
     return F.l1_loss if kind == "l1" else F.mse_loss
