@@ -224,7 +224,10 @@ def test_head_base_generated_refines_what_inference_decodes(demos, tmp_path):
     tokens, logits = policy._base_tokens(context, teacher, teacher_logits)
     assert torch.equal(tokens, teacher) and logits is teacher_logits
     # with no head nothing learns from the base, so no generation is run for it
-    policy.cfg.head.base, policy.cfg.head.name = "generated", "none"
+    from arpctl.heads import build_head
+
+    policy.cfg.head.base = "generated"
+    policy.head = build_head("none", cfg.prior.dim, cfg.tokenizer.horizon, meta.action_dim, cfg.head)
     tokens, logits = policy._base_tokens(context, teacher, teacher_logits)
     assert torch.equal(tokens, teacher) and logits is teacher_logits
 

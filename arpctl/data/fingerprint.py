@@ -57,9 +57,11 @@ def dataset_fingerprints(root: str | os.PathLike) -> tuple[str, str]:
     current, legacy = hashlib.sha256(), hashlib.sha256()
     for path in dataset_files(root):
         name = path.relative_to(root).as_posix()
-        line = f"{name}\0{path.stat().st_size}\0{_file_hash(path)}\n".encode()
+        provenance = path.read_bytes() if name == PROVENANCE else None  # small: read once, hashed twice
+        digest = _file_hash(path) if provenance is None else hashlib.sha256(provenance).hexdigest()
+        line = f"{name}\0{path.stat().st_size}\0{digest}\n".encode()
         legacy.update(line)
-        timeless = _timeless(path.read_bytes()) if name == PROVENANCE else None
+        timeless = _timeless(provenance) if provenance is not None else None
         if timeless is not None:
             line = f"{name}\0timeless\0{hashlib.sha256(timeless).hexdigest()}\n".encode()
         current.update(line)

@@ -233,8 +233,8 @@ class ARPPolicy(nn.Module):
     def _base_tokens(self, context: torch.Tensor, teacher_forced: torch.Tensor, teacher_logits: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """The tokens (B,N) the head's base is decoded from, and the logits (B,N,V) they came from."""
-        # with no head nothing learns from the base: skip the generation
-        mode = self.cfg.head.base if self.cfg.head.name != "none" else "teacher"
+        # a head that makes no network pass (none) learns nothing from the base: skip the generation
+        mode = self.cfg.head.base if self.head.passes_per_sample else "teacher"
         if mode == "teacher":
             return teacher_forced, teacher_logits
         was_training = self.prior.training
