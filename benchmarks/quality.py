@@ -13,6 +13,7 @@ Goals: ARP beats BC on every task, by 10 points on average; the paper's Easy (91
   python benchmarks/quality.py --seeds 3 --tasks reach-v3 drawer-open-v3 --policies arp
   python benchmarks/quality.py --quick --tasks drawer-open-v3 -- --token-noise 0.2   # a train flag
   python benchmarks/quality.py --quick --jobs 2 --work W     # two cells at a time, one thread each
+  python benchmarks/quality.py --first-seed 1 --seeds 2 --work W2   # seeds 1-2 beside a --quick run's seed 0
   python benchmarks/quality.py --cells W/cell-*.json V/cell-arp-reach-v3-seed0.json   # summary only
 
 With `--work W` a finished cell leaves `W/cell-POLICY-TASK-seedN.json`, and a later run with the same
@@ -156,6 +157,11 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
     return cell
 
 
+def cell_keys(tasks: list[str], seeds: range, policies: list[str]) -> list[tuple[str, int, str]]:
+    """(task, seed, policy) in training order: task by task, each seed's policies side by side."""
+    return [(task, seed, policy) for task in tasks for seed in seeds for policy in policies]
+
+
 def run_cells(work: Path, keys: list[tuple[str, int, str]], args) -> list[dict]:
     """Every (task, seed, policy) cell, `args.jobs` at a time, in the order given; finished ones are read."""
     done = {key: finished_cell(work, *key, args) for key in keys}
@@ -269,6 +275,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="one seed")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first training seed: `--first-seed 1 --seeds 2` adds seeds 1-2 to a seed-0 run [0]")
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--policies", nargs="+", default=["arp", "bc"], choices=["arp", "bc"])
     p.add_argument("--demos", type=int, default=10)
@@ -298,16 +306,18 @@ def main() -> None:
         return
     seeds = 1 if args.quick else args.seeds
     args.camera = list(dict.fromkeys(args.camera or DEFAULT_CAMERAS))
-    work = Path(args.work or tempfile.mkdtemp(prefix="arpctl-quality-"))
     if args.jobs < 1:
         p.error(f"--jobs must be at least 1, got {args.jobs}")
+    if args.first_seed < 0 or seeds < 1:
+        p.error(f"--first-seed must be >= 0 and --seeds >= 1, got {args.first_seed} and {seeds}")
+    work = Path(args.work or tempfile.mkdtemp(prefix="arpctl-quality-"))
     collect_all(work, args.tasks, args)
-    keys = [(task, seed, policy) for task in args.tasks for seed in range(seeds) for policy in args.policies]
+    keys = cell_keys(args.tasks, range(args.first_seed, args.first_seed + seeds), args.policies)
     args.cell_threads = 0  # train's default; set per worker by --jobs
     cells = run_cells(work, keys, args)
     print(json.dumps({
-        "benchmark": "quality", "seeds": seeds, "demos": args.demos, "image_size": args.image_size,
-        "cameras": args.camera,
+        "benchmark": "quality", "seeds": seeds, "first_seed": args.first_seed, "demos": args.demos,
+        "image_size": args.image_size, "cameras": args.camera,
         "action_noise": args.action_noise, "jobs": args.jobs, "work": str(work),
         "budget": budget(args),
         **summarize(cells, args.tasks, args.policies), "paper": PAPER, "bc_reference": BC_REFERENCE,

@@ -1,6 +1,8 @@
-"""benchmarks/quality.py --cells: the summary of cell records trained in separate runs, training nothing."""
+"""benchmarks/quality.py: the --cells summary of cell records trained in separate runs (training nothing),
+and which seeds a run trains."""
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -58,3 +60,16 @@ def test_a_duplicate_a_missing_run_or_a_missing_task_is_a_one_line_error(tmp_pat
     (tmp_path / "junk.json").write_text("{}")
     with pytest.raises(SystemExit, match="junk.json: not a cell record"):
         quality.read_cells([str(tmp_path / "junk.json")])
+
+
+def test_first_seed_adds_later_seeds_task_by_task():
+    keys = quality.cell_keys(["reach-v3", "assembly-v3"], range(1, 3), ["arp", "bc"])
+    assert keys == [("reach-v3", 1, "arp"), ("reach-v3", 1, "bc"), ("reach-v3", 2, "arp"), ("reach-v3", 2, "bc"),
+                    ("assembly-v3", 1, "arp"), ("assembly-v3", 1, "bc"), ("assembly-v3", 2, "arp"),
+                    ("assembly-v3", 2, "bc")]
+
+
+def test_a_negative_first_seed_is_a_usage_error(tmp_path):
+    done = subprocess.run([sys.executable, str(Path(quality.__file__)), "--first-seed", "-1", "--work", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert done.returncode == 2 and "--first-seed must be >= 0" in done.stderr
