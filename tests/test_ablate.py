@@ -117,6 +117,11 @@ def test_plan_lines_run_as_printed(spec, tmp_path, capsys):
     assert not out.exists()  # --plan runs nothing: no demos collected, no folder written
     assert [line["wave"] for line in lines] == [0, 1, 2, 1, 2] and lines[0]["cell"] == "prepare"
     assert all(line["finished"] is False for line in lines)
+    for line in lines[1:]:  # each budget flag once, with the override's value, not the budget's too
+        words = line["command"].split()
+        for flag, value in (("--tokenizer-epochs", "1"), ("--policy-epochs", "1"), ("--eval-every", "1"),
+                            ("--eval-episodes", "1")):
+            assert words.count(flag) == 1 and words[words.index(flag) + 1] == value, (flag, line["command"])
 
     # one thread per child: on a loaded machine, torch's default thread pool can stall for minutes
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}", OMP_NUM_THREADS="1")

@@ -45,6 +45,7 @@ BUDGETS = {
               "eval_every": max(_DEFAULTS.policy_epochs // PAPER_EVALUATIONS, 1),
               "eval_episodes": _DEFAULTS.eval_episodes},
 }
+BUDGET_FLAGS = {key: "--" + key.replace("_", "-") for key in BUDGETS["paper"]}
 # Stage I options: cells agreeing on all of these (and on the seed) can share one tokenizer
 STAGE_ONE_FLAGS = ("--preset", "--quantizer", "--fsq-levels", "--vq-codebook-size", "--vq-commitment", "--lfq-bits",
                    "--lfq-entropy-weight", "--decoder", "--align-weight", "--align-temperature", "--horizon",
@@ -114,15 +115,37 @@ def stage_one_signature(args: list[str]) -> tuple:
     return tuple((flag, _flag_value(args, flag)) for flag in STAGE_ONE_FLAGS)
 
 
+def _without_flags(args: list[str], flags) -> list[str]:
+    """`args` less each of `flags` and its value."""
+    kept, skip = [], False
+    for arg in args:
+        if skip:
+            skip = False
+        elif arg in flags:
+            skip = True
+        else:
+            kept.append(arg)
+    return kept
+
+
 def _train_args(plan: Plan, column: Column, seed: int, own_args: list[str]) -> list[str]:
-    """A cell's `arpctl train` flags: the seed, the budget, the plan's options, then its own."""
+    """A cell's `arpctl train` flags: the seed, the budget, the plan's options, then its own.
+
+    A budget override among the plan's options (`--policy-epochs 300`) replaces the budget's value
+    in place, so a cell's command names each budget flag once.
+    """
     budget = BUDGETS[plan.budget]
-    args = ["--seed", str(seed), "--tokenizer-epochs", str(budget["tokenizer_epochs"]),
-            "--policy-epochs", str(budget["policy_epochs"])]
-    if column.simulator_task:
-        args += ["--eval-every", str(budget["eval_every"]), "--eval-episodes",
-                 str(budget["eval_episodes"]), "--eval-task", column.simulator_task, "--val-episodes", "0"]
-    return args + [*plan.options, *own_args, "--no-progress", "--no-plot"]
+
+    def flag(key: str) -> list[str]:
+        name = BUDGET_FLAGS[key]
+        return [name, _flag_value(plan.options, name) or str(budget[key])]
+
+    args = ["--seed", str(seed), *flag("tokenizer_epochs"), *flag("policy_epochs")]
+    if column.simulator_task:  # offline columns never evaluate in a simulator: no evaluation flags
+        args += [*flag("eval_every"), *flag("eval_episodes"), "--eval-task", column.simulator_task,
+                 "--val-episodes", "0"]
+    options = _without_flags(plan.options, BUDGET_FLAGS.values())
+    return args + [*options, *own_args, "--no-progress", "--no-plot"]
 
 
 def build_cells(plan: Plan, spec: AblationSpec, root: Path) -> list[Cell]:

@@ -19,7 +19,7 @@ log = logging.getLogger("arpctl")
 
 
 def _options(args: argparse.Namespace) -> list[str]:
-    """Flags every cell's `arpctl train` gets on top of the budget's (later flags win)."""
+    """Flags every cell's `arpctl train` gets; a budget override replaces the budget's value (cells._train_args)."""
     options = ["--preset", args.preset] if args.preset else []
     for flag in ("tokenizer_epochs", "policy_epochs", "eval_every", "eval_episodes"):
         value = getattr(args, flag)
