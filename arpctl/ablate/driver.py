@@ -8,8 +8,8 @@ import shutil
 import sys
 from pathlib import Path
 
-from arpctl.ablate.cells import (Cell, Column, Plan, build_cells, check_plan, describe_failures, dump_plan,
-                                 load_ablation, run_cells, save_plan, table_of)
+from arpctl.ablate.cells import (BUDGET_FLAGS, Cell, Column, Plan, build_cells, check_plan, describe_failures,
+                                 dump_plan, load_ablation, run_cells, save_plan, table_of)
 from arpctl.ablate.specs import check_baselines, list_specs, load_spec
 from arpctl.util.errors import ArpctlError, UsageError
 from arpctl.util.options import check_at_least, check_image_size
@@ -21,10 +21,10 @@ log = logging.getLogger("arpctl")
 def _options(args: argparse.Namespace) -> list[str]:
     """Flags every cell's `arpctl train` gets; a budget override replaces the budget's value (cells._train_args)."""
     options = ["--preset", args.preset] if args.preset else []
-    for flag in ("tokenizer_epochs", "policy_epochs", "eval_every", "eval_episodes"):
-        value = getattr(args, flag)
+    for key, flag in BUDGET_FLAGS.items():
+        value = getattr(args, key)
         if value is not None:
-            options += [f"--{flag.replace('_', '-')}", str(value)]
+            options += [flag, str(value)]
     for assignment in args.set:
         options += ["--set", assignment]
     return options
