@@ -157,6 +157,11 @@ def test_offline_ablation_on_a_dataset_reports_action_error(spec, tmp_path, caps
     out = tmp_path / "offline"
     args = ["ablate", str(spec), "--dataset", str(demos), "--offline", "--seeds", "1", "--out", str(out),
             "--tokenizer-epochs", "1", "--policy-epochs", "1", "--no-progress", *TINY_SET, "--format", "json"]
+    # scored offline, a cell has no simulator: its command carries no evaluation flags, even when asked
+    assert main([*args, "--eval-every", "1", "--eval-episodes", "1", "--plan"]) == 0
+    commands = [json.loads(line)["command"] for line in capsys.readouterr().out.splitlines()[1:]]
+    assert commands and all("--policy-epochs 1" in c for c in commands)
+    assert not any(flag in c for c in commands for flag in ("--eval-every", "--eval-episodes", "--eval-task"))
     assert main(args) == 0
     table = json.loads(capsys.readouterr().out)
     assert "lower is better" in table["caption"]
