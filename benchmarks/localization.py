@@ -8,7 +8,7 @@ labelled with the object's position, train an encoder (arpctl's VisionEncoder at
 the position; frames of `--test-layouts` other layouts measure it: the mean 3-D error and the share
 within `--radius` (reach-v3's success radius, 5 cm). `blind` predicts the training layouts' mean.
 
-  python benchmarks/localization.py [--task reach-v3] [--variant NAME:KEY=VALUE,...]...
+  python benchmarks/localization.py [--task reach-v3] [--variant NAME:KEY=VALUE,...]... [--quick]
 """
 
 from __future__ import annotations
@@ -123,7 +123,10 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--variant", action="append", default=None,
                     help="NAME:KEY=VALUE,... VisionConfig fields (JSON values); repeatable")
+    ap.add_argument("--quick", action="store_true", help="10 test layouts, 200 steps: a smoke run")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.test_layouts, args.steps = 10, 200
     torch.set_num_threads(args.threads)
     precision = resolve_precision("auto", torch.device("cpu"))
     target = args.target or ("goal" if args.task == "reach-v3" else "object")

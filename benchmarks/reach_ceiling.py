@@ -9,13 +9,15 @@ image, and one camera gives its direction, not its depth. This measures the ceil
   for the mean of the goals seen at that position (k nearest of many layouts);
 - `pixel_position`: the same, knowing only which pixel of `--image-size` the goal's centre falls in;
 - `ten_demos_linear`: the same exact image position, but the map from it to the goal learnt by least
-  squares from 10 layouts (a demo set's worth), averaged over many draws of 10.
+  squares from 10 layouts (a demo set's worth), averaged over many draws of 10;
+- `ten_demos_nearest`: reaching for the goal of the nearest of 10 demos (known exactly): a policy
+  that recognises which demo a layout is closest to and replays it, interpolating nothing.
 
 Goals come from the environment's own resets (its sampling and rejection rule). The projection is
 checked against the renderer: the goal site's pixel centroid against where the camera model puts
 it (`reprojection_error_px`).
 
-  python benchmarks/reach_ceiling.py [--image-size 64] [--layouts 10000]
+  python benchmarks/reach_ceiling.py [--image-size 64] [--layouts 10000] [--quick]
 """
 
 from __future__ import annotations
@@ -98,13 +100,25 @@ def ten_demo_linear(train_uv, train_goals, test_uv, test_goals, draws: int, rng)
     return float(np.mean(rates))
 
 
+def ten_demo_nearest(train_goals, test_goals, draws: int, rng) -> float:
+    rates = []
+    for _ in range(draws):
+        demos = train_goals[rng.choice(len(train_goals), 10, replace=False)]
+        nearest = np.linalg.norm(test_goals[:, None] - demos[None], axis=-1).argmin(1)
+        rates.append(success(demos[nearest], test_goals))
+    return float(np.mean(rates))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--camera", default="corner2")
     parser.add_argument("--layouts", type=int, default=10000, help="resets sampled (half to fit, half to test)")
     parser.add_argument("--neighbours", type=int, default=50)
+    parser.add_argument("--quick", action="store_true", help="1,000 layouts: a smoke run")
     args = parser.parse_args()
+    if args.quick:
+        args.layouts = 1000
 
     env = MetaWorldEnv(TASK, camera=args.camera, image_size=args.image_size)
     try:
@@ -131,6 +145,7 @@ def main() -> None:
         "success_pixel_position": round(success(nearest_mean(np.round(train_uv), train_goals, np.round(test_uv),
                                                              args.neighbours), test_goals), 3),
         "success_ten_demos_linear": round(ten_demo_linear(train_uv, train_goals, test_uv, test_goals, 200, rng), 3),
+        "success_ten_demos_nearest": round(ten_demo_nearest(train_goals, test_goals, 200, rng), 3),
     }
     print(json.dumps(report, indent=2))
 
