@@ -64,6 +64,9 @@ def run_evaluations(run: Path, dataset: Path | None) -> dict:
     if not config_file.is_file():
         raise ArpctlError(f"{run}: no config.json (expected an `arpctl train` run folder)")
     saved = json.loads(config_file.read_text())
+    seed = saved.get("config", {}).get("train", {}).get("seed")
+    if not isinstance(seed, int) or not (dataset or saved.get("dataset")):
+        raise ArpctlError(f"{config_file}: expected `dataset` and `config.train.seed` (an `arpctl train` run)")
     data = Path(dataset or saved["dataset"])
     provenance_file = data / "meta" / "arpctl_provenance.json"
     if not provenance_file.is_file():
@@ -78,9 +81,12 @@ def run_evaluations(run: Path, dataset: Path | None) -> dict:
     task = records[0]["task"]
     if task not in provenance["seeds"]:
         raise ArpctlError(f"{provenance_file}: no demos of {task!r} (has {', '.join(provenance['seeds'])})")
-    successes = np.array([r["successes"] for r in records if r["task"] == task], dtype=float)
-    return {"task": task, "demo_seeds": provenance["seeds"][task], "seed": saved["config"]["train"]["seed"],
-            "successes": successes}
+    rows = [r["successes"] for r in records if r["task"] == task]
+    if len({len(row) for row in rows}) > 1:
+        raise ArpctlError(f"{run / EVAL_FILE}: evaluations of {task} with different episode counts "
+                          f"({sorted({len(row) for row in rows})}); expected one count")
+    return {"task": task, "demo_seeds": provenance["seeds"][task], "seed": seed,
+            "successes": np.array(rows, dtype=float)}
 
 
 def layouts(task: str, seeds: list[int]) -> dict[str, np.ndarray]:
@@ -94,7 +100,7 @@ def layouts(task: str, seeds: list[int]) -> dict[str, np.ndarray]:
 
 def coverage(runs: list[Path], dataset: Path | None) -> dict:
     by_task: dict[str, list] = {}
-    report = {"runs": []}
+    report = {"benchmark": "coverage", "runs": []}
     for run in runs:
         ev = run_evaluations(run, dataset)
         episodes = ev["successes"].shape[1]
@@ -105,7 +111,7 @@ def coverage(runs: list[Path], dataset: Path | None) -> dict:
         distances = {p: nearest_distance(episode_layouts[p], demos[p]) for p in moved}
         report["runs"].append({"run": str(run), "task": ev["task"], "demos": len(ev["demo_seeds"]),
                                "evaluations": int(ev["successes"].shape[0]), "episodes": episodes,
-                               "success": round(100 * float(success.mean()), 1),
+                               "mean_success": round(100 * float(success.mean()), 1),
                                "parts": {p: relation(d, success) for p, d in distances.items()}})
         by_task.setdefault(ev["task"], []).append((distances, success))
     report["pooled"] = {}

@@ -36,18 +36,21 @@ def test_a_run_evaluated_on_its_demos_layouts_succeeds_nearest(tmp_path, capsys)
     assert kept == [episode_seed(0, i) for i in range(3)]
     run = tmp_path / "run"
     run.mkdir()
-    (run / "config.json").write_text(json.dumps({"dataset": str(tmp_path / "moved"), "config": {"train": {"seed": 0}}}))
     outcomes = [[1, 1, 1, 0, 0, 0], [1, 1, 0, 0, 0, 0]]
     (run / "eval.jsonl").write_text("".join(json.dumps({"task": TASK, "episodes": 6, "successes": o}) + "\n"
                                             for o in outcomes))
 
+    (run / "config.json").write_text(json.dumps({"dataset": str(demos)}))
+    assert coverage.main([str(run)]) == 1  # no training seed: not a run's config
+    assert "config.train.seed" in capsys.readouterr().err
+    (run / "config.json").write_text(json.dumps({"dataset": str(tmp_path / "moved"), "config": {"train": {"seed": 0}}}))
     assert coverage.main([str(run)]) == 1  # the run's dataset has moved
     assert "arpctl_provenance.json: missing" in capsys.readouterr().err
     assert coverage.main([str(run), "--dataset", str(demos)]) == 0
     report = json.loads(capsys.readouterr().out)
     (entry,) = report["runs"]
     assert entry["evaluations"] == 2 and entry["episodes"] == 6 and entry["demos"] == 3
-    assert entry["success"] == 41.7
+    assert entry["mean_success"] == 41.7
     box = entry["parts"]["object"]  # the button's box moves at every reset
     assert box["thirds"][0]["to_cm"] == 0.0 and box["thirds"][0]["success"] == 100.0
     assert box["thirds"][-1]["from_cm"] > 0 and box["thirds"][-1]["success"] == 0.0
