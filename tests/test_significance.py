@@ -61,6 +61,17 @@ def test_intervals_are_reproducible_and_independent_of_row_order():
     assert np.array_equal(replicates(rows["a"], private_key("a", TASK)), replicates(rows["a"], private_key("a", TASK)))
 
 
+def test_a_best_is_not_bold_while_a_row_is_missing_or_alone():
+    """A partly trained ablation: the rows not yet trained print as missing, and could be the best."""
+    rows = {"good": episode_cell(0.9, 1), "bad": episode_cell(0.3, 2)}
+    partial = table_of({**rows, "pending": []}).cells()
+    assert partial["good", TASK].best and not partial["good", TASK].bold
+    assert partial["bad", TASK].ci[0] > 0  # still tested against the best
+    assert table_of(rows).cells()["good", TASK].bold
+    alone = table_of({"good": rows["good"], "pending": []}).cells()
+    assert alone["good", TASK].best and not alone["good", TASK].bold
+
+
 def test_one_seed_is_never_a_winner():
     cells = table_of({"good": episode_cell(0.95, 9, seeds=1), "bad": episode_cell(0.05, 10, seeds=1)}).cells()
     assert cells["bad", TASK].tied and cells["bad", TASK].ci is None

@@ -185,7 +185,8 @@ def _mark_best(cells: dict, col: Column, rows: list[str], variant_rows: list[str
             if r in variant_rows and math.isclose(cells[r, col.name].mean, cells[best, col.name].mean, **_TIE):
                 cells[r, col.name] = replace(cells[r, col.name], best=r == best, bold=True)
         return
-    below_beyond_noise = True
+    # a row not yet trained might be the best, and a row alone beats nothing: neither may be bold
+    below_beyond_noise = bool(others) and len(others) == len(rows) - 1
     any_tied = False
     for r in others:
         diff = significance.difference(replicates[best], replicates[r],
