@@ -25,3 +25,21 @@ def test_disabled_writes_nothing():
         bar.update(1, frames=3)
         bar.refresh()
     assert stream.getvalue() == ""
+
+
+def test_rate_and_eta_are_the_whole_runs_when_work_finishes_rarely(monkeypatch):
+    """An ablation finishes a cell every ~16 minutes and redraws every 10 s in between: the rate and
+    the ETA must be the run's average, not an average over redraws (that read 10 s/cell and a 1:43 ETA)."""
+    import re
+
+    clock = [0.0]
+    monkeypatch.setattr("tqdm.std.time", lambda: clock[0])
+    stream = io.StringIO()
+    with Progress(12, "ablation cells", unit="cell", stream=stream, log_every=10) as bar:
+        for tick in range(1, 200):
+            clock[0] = 10.0 * tick
+            bar.update(1) if tick in (96, 192) else bar.refresh(running="none/seed-0")
+        last = stream.getvalue().splitlines()[-1]
+    seconds_per_cell = float(re.search(r"([\d.]+)s/cell", last).group(1))
+    assert 900 < seconds_per_cell < 1000, last  # 1990 s for 2 cells
+    assert "<2:46:" in last or "<2:45:" in last, last  # 10 cells left at ~995 s each
