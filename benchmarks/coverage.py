@@ -82,9 +82,10 @@ def run_evaluations(run: Path, dataset: Path | None) -> dict:
     if task not in provenance["seeds"]:
         raise ArpctlError(f"{provenance_file}: no demos of {task!r} (has {', '.join(provenance['seeds'])})")
     rows = [r["successes"] for r in records if r["task"] == task]
-    if len({len(row) for row in rows}) > 1:
+    counts = sorted({len(row) for row in rows})
+    if len(counts) > 1:
         raise ArpctlError(f"{run / EVAL_FILE}: evaluations of {task} with different episode counts "
-                          f"({sorted({len(row) for row in rows})}); expected one count")
+                          f"({counts}); expected one count")
     return {"task": task, "demo_seeds": provenance["seeds"][task], "seed": seed,
             "successes": np.array(rows, dtype=float)}
 
