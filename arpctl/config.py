@@ -162,21 +162,28 @@ class VisionConfig:
     # near blind. At 0.5, same data, seed and tokenizer: reach ARP 36% / BC 39% against 22% / 17%,
     # sweep-into 22% / 13% against 12% / 12%, assembly 41% / 62% against 44% / 23%; Easy tasks unchanged
     state_dropout: float = 0.5
+    # Where the keypoints (a spatial softmax) are read: 0 = over the last map's own features, as
+    # before; N > 0 = N learnt keypoint maps (a 1x1 conv, then a softmax with a learnt temperature)
+    keypoints: int = 0
+    keypoint_stage: int = -1          # the conv stage whose map they read (-1: the last)
 
     SECTION: ClassVar[str] = "vision"
     RANGES: ClassVar[dict] = {"channels": POSITIVE, "visual_dim": POSITIVE, "state_dim_hidden": POSITIVE,
                               "shift_pixels": NON_NEGATIVE, "color_jitter": Range(0.0),
                               "activation": Choice(("relu", "silu", "mish")),
-                              "state_dropout": FRACTION}
+                              "state_dropout": FRACTION, "keypoints": NON_NEGATIVE}
 
     def validate(self) -> None:
         check_section(self)
+        if not -len(self.channels) <= self.keypoint_stage < len(self.channels):
+            raise ConfigError("vision.keypoint_stage", f"expected a stage index in [{-len(self.channels)}, "
+                                                       f"{len(self.channels) - 1}], got {self.keypoint_stage}")
 
     @staticmethod
     def upgrade(data: dict) -> dict:
         """A config written before `activation` existed had a Mish CNN, and one written before
         `state_dropout` trained with every state: each loads (and resumes) so whatever the default."""
-        return {"activation": "mish", "state_dropout": 0.0, **data}
+        return {"activation": "mish", "state_dropout": 0.0, "keypoints": 0, "keypoint_stage": -1, **data}
 
 
 @dataclass

@@ -109,6 +109,27 @@ def test_configs_written_before_state_dropout_resume_without_it():
     assert from_dict(RunConfig, to_dict(cfg)).vision.state_dropout == 0.25
 
 
+def test_configs_written_before_learnt_keypoints_rebuild_the_softmax_over_features():
+    doc = to_dict(RunConfig())
+    del doc["vision"]["keypoints"], doc["vision"]["keypoint_stage"]
+    vision = from_dict(RunConfig, doc).vision
+    assert (vision.keypoints, vision.keypoint_stage) == (0, -1)
+    cfg = RunConfig()
+    cfg.vision.keypoints, cfg.vision.keypoint_stage = 16, 2
+    vision = from_dict(RunConfig, to_dict(cfg)).vision
+    assert (vision.keypoints, vision.keypoint_stage) == (16, 2)
+
+
+def test_keypoint_stage_outside_the_cnn_names_the_field_and_the_range():
+    cfg = RunConfig()
+    cfg.vision.keypoint_stage = len(cfg.vision.channels)
+    with pytest.raises(UsageError, match=r"vision\.keypoint_stage.*expected a stage index in \[-4, 3\], got 4"):
+        cfg.vision.validate()
+    cfg.vision.keypoint_stage, cfg.vision.keypoints = -1, -2
+    with pytest.raises(UsageError, match=r"vision\.keypoints"):
+        cfg.vision.validate()
+
+
 def test_configs_written_before_bc_dropout_give_bc_the_dropout_it_trained_with():
     # BC's transformer used prior.dropout until it had its own; an old run must rebuild that network
     doc = to_dict(RunConfig())

@@ -4,7 +4,7 @@ import torch
 from arpctl.config import VisionConfig
 from arpctl.util.errors import UsageError
 from arpctl.models.observation import ObservationEncoder
-from arpctl.models.vision import Float32GroupNorm, ImageAugmentation, Mish, VisionEncoder
+from arpctl.models.vision import Float32GroupNorm, ImageAugmentation, LearntKeypoints, Mish, VisionEncoder
 
 SMALL = VisionConfig(channels=(8, 16), visual_dim=24, state_dim_hidden=16)
 
@@ -64,10 +64,40 @@ def test_colour_jitter_stays_in_range_and_changes_the_image():
     assert corr > 0.999
 
 
-def test_vision_encoder_learns_where_a_dot_is():
+def test_learnt_keypoint_is_the_peak_of_its_map_once_sharp():
+    kp = LearntKeypoints(channels=2, count=1)
+    with torch.no_grad():
+        kp.maps.weight.zero_()
+        kp.maps.weight[0, 1] = 1.0           # the keypoint reads channel 1
+        kp.maps.bias.zero_()
+        kp.log_temperature.fill_(-5.0)        # sharp: the softmax is nearly one-hot
+    x = torch.zeros(1, 2, 8, 8)
+    x[0, 1, 2, 5] = 1.0                       # the peak at row 2, column 5
+    x[0, 0, 6, 1] = 1.0                       # channel 0 is not read
+    grid = torch.linspace(-1, 1, 8)
+    torch.testing.assert_close(kp(x), torch.tensor([[grid[5], grid[2]]]), atol=1e-3, rtol=0)
+    with torch.no_grad():
+        kp.log_temperature.fill_(5.0)         # flat: every pixel alike, the centre
+    torch.testing.assert_close(kp(x), torch.zeros(1, 2), atol=1e-2, rtol=0)
+
+
+def test_learnt_keypoints_read_the_named_stage_and_train_their_temperature():
+    cfg = VisionConfig(channels=(8, 16, 32), visual_dim=24, keypoints=5, keypoint_stage=0)
+    enc = VisionEncoder(cfg, (32, 32))
+    assert enc.keypoints.maps.in_channels == 8 and enc.out.in_features == 2 * 5 + 32
+    enc(images(4, 32, 32)).square().mean().backward()
+    assert enc.keypoints.log_temperature.grad is not None and enc.keypoints.log_temperature.grad != 0
+    # keypoints=0 keeps the softmax over the read map's own features (what runs before it were built with)
+    plain = VisionEncoder(VisionConfig(channels=(8, 16, 32), visual_dim=24, keypoint_stage=1), (32, 32))
+    assert plain.out.in_features == 2 * 16 + 32
+
+
+@pytest.mark.parametrize("keypoints", [0, 8])
+def test_vision_encoder_learns_where_a_dot_is(keypoints):
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    enc = VisionEncoder(VisionConfig(channels=(8, 16), visual_dim=2, shift_pixels=0, color_jitter=0.0), (32, 32))
+    enc = VisionEncoder(VisionConfig(channels=(8, 16), visual_dim=2, shift_pixels=0, color_jitter=0.0,
+                                     keypoints=keypoints), (32, 32))
     opt = torch.optim.AdamW(enc.parameters(), lr=3e-3)
 
     def batch(n):

@@ -130,6 +130,23 @@ class SpatialSoftmax(nn.Module):
         return torch.cat([(attn.sum(2) * xs).sum(-1), (attn.sum(3) * ys).sum(-1)], dim=1)
 
 
+class LearntKeypoints(nn.Module):
+    """(B, C, H, W) -> (B, 2K): K keypoint maps (a 1x1 conv) through a softmax with a learnt temperature.
+
+    A softmax over normalised features is flat (logits of about unit scale), so its keypoint moves
+    little with the object; the conv's logits, unnormalised, and the temperature can make it sharp.
+    """
+
+    def __init__(self, channels: int, count: int):
+        super().__init__()
+        self.maps = nn.Conv2d(channels, count, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.softmax = SpatialSoftmax()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.softmax(self.maps(x.float()) / self.log_temperature.exp())
+
+
 class VisionEncoder(nn.Module):
     """uint8 (B, H, W, 3) -> (B, cfg.visual_dim). Augments only in training mode.
 
@@ -147,9 +164,11 @@ class VisionEncoder(nn.Module):
         self.augment = ImageAugmentation(self.image_size, cfg.shift_pixels, cfg.color_jitter)
         chans = (3,) + tuple(cfg.channels)
         self.stages = nn.Sequential(*[ConvStage(a, b, cfg.activation) for a, b in zip(chans[:-1], chans[1:])])
-        self.keypoints = SpatialSoftmax()
+        self.keypoint_stage = cfg.keypoint_stage % len(cfg.channels)
+        read = cfg.channels[self.keypoint_stage]
+        self.keypoints = LearntKeypoints(read, cfg.keypoints) if cfg.keypoints else SpatialSoftmax()
         # keypoints (where) + global average (what) of the last feature map
-        self.out = nn.Linear(3 * chans[-1], cfg.visual_dim)
+        self.out = nn.Linear(2 * (cfg.keypoints or read) + chans[-1], cfg.visual_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = to_float_image(images)
@@ -157,6 +176,9 @@ class VisionEncoder(nn.Module):
             raise UsageError(f"images: expected {self.image_size[0]}x{self.image_size[1]} pixels, "
                              f"got {x.shape[2]}x{x.shape[3]}")
         x = (self.augment(x) - 0.5) / 0.5
-        features = self.stages(x)
-        pooled = torch.cat([self.keypoints(features), features.float().mean(dim=(2, 3))], dim=1)
+        for index, stage in enumerate(self.stages):
+            x = stage(x)
+            if index == self.keypoint_stage:
+                where = self.keypoints(x)
+        pooled = torch.cat([where, x.float().mean(dim=(2, 3))], dim=1)
         return self.out(pooled)
