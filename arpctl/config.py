@@ -181,8 +181,9 @@ class VisionConfig:
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """A config written before `activation` existed had a Mish CNN, and one written before
-        `state_dropout` trained with every state: each loads (and resumes) so whatever the default."""
+        """A config written before `activation` existed had a Mish CNN, one written before
+        `state_dropout` trained with every state, and one written before `keypoints` read its keypoints
+        from the last map's features: each loads (and resumes) so whatever the default."""
         return {"activation": "mish", "state_dropout": 0.0, "keypoints": 0, "keypoint_stage": -1, **data}
 
 

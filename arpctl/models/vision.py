@@ -167,7 +167,7 @@ class VisionEncoder(nn.Module):
         self.keypoint_stage = cfg.keypoint_stage % len(cfg.channels)
         read = cfg.channels[self.keypoint_stage]
         self.keypoints = LearntKeypoints(read, cfg.keypoints) if cfg.keypoints else SpatialSoftmax()
-        # keypoints (where) + global average (what) of the last feature map
+        # keypoints (where: of the keypoint stage's map) + global average (what: of the last map)
         self.out = nn.Linear(2 * (cfg.keypoints or read) + chans[-1], cfg.visual_dim)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
