@@ -328,7 +328,8 @@ class TrainConfig:
     # 1e-4 (QueST's): perplexity 32, L1 0.025 after 30 epochs (measured, same data)
     lr: float = 1e-4
     policy_lr: float = 1e-3
-    weight_decay: float = 1e-4
+    weight_decay: float = 1e-4        # Stage I's
+    policy_weight_decay: float = 1e-4  # Stage II's (ARP's prior and head, or BC)
     min_lr_ratio: float = 0.1         # cosine to lr * ratio
     grad_clip: float = 1.0
     val_episodes: int = 1             # episodes held out for validation metrics
@@ -351,6 +352,7 @@ class TrainConfig:
     RANGES: ClassVar[dict] = {
         "seed": NON_NEGATIVE, "history": POSITIVE, "batch_size": POSITIVE, "tokenizer_epochs": POSITIVE,
         "policy_epochs": POSITIVE, "lr": ABOVE_ZERO, "policy_lr": ABOVE_ZERO, "weight_decay": Range(0.0),
+        "policy_weight_decay": Range(0.0),
         "min_lr_ratio": Range(0.0, 1.0), "grad_clip": Range(0.0), "val_episodes": NON_NEGATIVE,
         "precision": Choice(PRECISIONS), "threads": NON_NEGATIVE, "steps_per_epoch": NON_NEGATIVE,
         "eval_every": NON_NEGATIVE, "eval_episodes": POSITIVE, "execute_steps": POSITIVE,
@@ -363,11 +365,14 @@ class TrainConfig:
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """Read a config written before `precision` existed (`bf16: true|false`).
+        """Read a config written before `precision` existed (`bf16: true|false`), or before Stage II
+        had a weight decay of its own (both stages then used `weight_decay`).
 
         `true` was the default every run wrote, meant as "the fast path", so it reads as auto
         (bf16 exactly where the hardware has it); `false` came from --no-bf16 and reads as fp32.
         """
+        if "policy_weight_decay" not in data and "weight_decay" in data:
+            data = {**data, "policy_weight_decay": data["weight_decay"]}
         if "bf16" not in data:
             return data
         data = dict(data)
@@ -436,6 +441,7 @@ _QUEST = {
     "prior.code_smoothing": 0.0, "prior.decode": "argmax",  # QueST's one-hot cross-entropy, argmax codes
     "vision.channels": (64, 128, 256, 512), "vision.visual_dim": 256, "vision.state_dim_hidden": 128,
     "train.batch_size": 128, "train.lr": 1e-4, "train.policy_lr": 1e-4, "train.weight_decay": 1e-4,
+    "train.policy_weight_decay": 1e-4,
     "train.min_lr_ratio": 0.1,
 }
 # `--preset NAME`: applied first, so flags and --set still override it; the name goes into config.json.
@@ -476,7 +482,8 @@ FLAGS = {
     "state_dropout": ("vision", "state_dropout"),
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),
-    "lr": ("train", "lr"), "policy_lr": ("train", "policy_lr"), "val_episodes": ("train", "val_episodes"),
+    "lr": ("train", "lr"), "policy_lr": ("train", "policy_lr"),
+    "policy_weight_decay": ("train", "policy_weight_decay"), "val_episodes": ("train", "val_episodes"),
     "steps_per_epoch": ("train", "steps_per_epoch"), "threads": ("train", "threads"),
     "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
     "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),

@@ -109,6 +109,18 @@ def test_configs_written_before_state_dropout_resume_without_it():
     assert from_dict(RunConfig, to_dict(cfg)).vision.state_dropout == 0.25
 
 
+def test_configs_written_before_a_stage_two_weight_decay_give_stage_two_the_shared_one():
+    # both stages used train.weight_decay until Stage II had its own: an old run resumes with it
+    cfg = RunConfig()
+    cfg.train.weight_decay = 0.03
+    doc = to_dict(cfg)
+    del doc["train"]["policy_weight_decay"]
+    assert from_dict(RunConfig, doc).train.policy_weight_decay == 0.03
+    cfg.train.policy_weight_decay = 0.5
+    loaded = from_dict(RunConfig, to_dict(cfg)).train
+    assert (loaded.weight_decay, loaded.policy_weight_decay) == (0.03, 0.5)
+
+
 def test_configs_written_before_learnt_keypoints_rebuild_the_softmax_over_features():
     doc = to_dict(RunConfig())
     del doc["vision"]["keypoints"], doc["vision"]["keypoint_stage"]

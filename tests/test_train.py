@@ -297,6 +297,18 @@ def test_preset_is_written_into_the_config_and_flags_override_it(demos, tmp_path
     assert "--preset paper: the run was made with --preset quest" in capsys.readouterr().err
 
 
+def test_each_stage_trains_with_its_own_weight_decay(demos, tmp_path):
+    run = tmp_path / "decay"
+    assert train(demos, run, "--tokenizer-epochs", "1", "--policy-epochs", "1", "--steps-per-epoch", "1",
+                 "--set", "train.weight_decay=0.02", "--policy-weight-decay", "0.3") == 0
+
+    def decays(stage):
+        groups = json.loads((run / stage / "state.json").read_text())["optimizer"]["param_groups"]
+        return {g["weight_decay"] for g in groups}
+
+    assert decays("tokenizer") == {0.02} and decays("policy") == {0.3}
+
+
 def test_cuda_asked_for_without_one_is_a_one_line_error(demos, tmp_path, capsys):
     import torch
 

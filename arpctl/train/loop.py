@@ -112,14 +112,16 @@ class StageTrainer:
     """
 
     def __init__(self, run_dir: Path, stage: str, model: torch.nn.Module, cfg: RunConfig, ds, split: Split,
-                 epochs: int, lr: float, progress: bool = True, runtime: Runtime | None = None):
+                 epochs: int, lr: float, progress: bool = True, runtime: Runtime | None = None,
+                 weight_decay: float | None = None):
         self.runtime = runtime or cpu_runtime()
         self.ranks, self.device = self.runtime.ranks, self.runtime.device
         self.run_dir, self.stage, self.model, self.cfg = run_dir, stage, model.to(self.device), cfg
         self.ds, self.split, self.epochs, self.lr = ds, split, epochs, lr
         self.progress = progress and self.ranks.main
         self.params = [p for p in model.parameters() if p.requires_grad]
-        self.optimizer = adamw(self.params, lr, cfg.train.weight_decay, self.device)
+        decay = cfg.train.weight_decay if weight_decay is None else weight_decay
+        self.optimizer = adamw(self.params, lr, decay, self.device)
         self.scaler = self.runtime.precision.grad_scaler()
         self.folder = run_dir / stage
         n = len(split.train)
@@ -303,7 +305,7 @@ def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Sp
     torch.manual_seed(cfg.train.seed + 1)
     policy = build_policy(cfg, meta, skill)
     trainer = StageTrainer(run_dir, "policy", policy, cfg, ds, split, cfg.train.policy_epochs,
-                           cfg.train.policy_lr, progress, runtime)
+                           cfg.train.policy_lr, progress, runtime, cfg.train.policy_weight_decay)
     head = cfg.head
 
     def step_loss(batch: dict, epoch: int):

@@ -91,6 +91,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--temperature", type=float, help="sampling temperature [1.0]")
     s2.add_argument("--policy-epochs", type=int, help="[300]")
     s2.add_argument("--policy-lr", type=float, help="Stage II learning rate [1e-3]")
+    s2.add_argument("--policy-weight-decay", type=float, metavar="WD",
+                    help="Stage II AdamW weight decay (ARP's prior and head, or BC) [1e-4]")
 
     c = p.add_argument_group("data, schedule and evaluation")
     c.add_argument("--history", type=int, help="observation frames h [1]")
