@@ -112,16 +112,15 @@ class StageTrainer:
     """
 
     def __init__(self, run_dir: Path, stage: str, model: torch.nn.Module, cfg: RunConfig, ds, split: Split,
-                 epochs: int, lr: float, progress: bool = True, runtime: Runtime | None = None,
-                 weight_decay: float | None = None):
+                 epochs: int, lr: float, weight_decay: float, progress: bool = True,
+                 runtime: Runtime | None = None):
         self.runtime = runtime or cpu_runtime()
         self.ranks, self.device = self.runtime.ranks, self.runtime.device
         self.run_dir, self.stage, self.model, self.cfg = run_dir, stage, model.to(self.device), cfg
         self.ds, self.split, self.epochs, self.lr = ds, split, epochs, lr
         self.progress = progress and self.ranks.main
         self.params = [p for p in model.parameters() if p.requires_grad]
-        decay = cfg.train.weight_decay if weight_decay is None else weight_decay
-        self.optimizer = adamw(self.params, lr, decay, self.device)
+        self.optimizer = adamw(self.params, lr, weight_decay, self.device)
         self.scaler = self.runtime.precision.grad_scaler()
         self.folder = run_dir / stage
         n = len(split.train)
@@ -269,7 +268,7 @@ def train_tokenizer(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split:
     torch.manual_seed(cfg.train.seed)
     model = SkillModel(cfg, meta)
     trainer = StageTrainer(run_dir, "tokenizer", model, cfg, ds, split, cfg.train.tokenizer_epochs,
-                           cfg.train.lr, progress, runtime)
+                           cfg.train.lr, cfg.train.weight_decay, progress, runtime)
 
     def validate(epoch: int) -> dict:
         # without held-out episodes, report on a fixed spread of 256 training samples (cheap, comparable)
@@ -305,7 +304,7 @@ def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Sp
     torch.manual_seed(cfg.train.seed + 1)
     policy = build_policy(cfg, meta, skill)
     trainer = StageTrainer(run_dir, "policy", policy, cfg, ds, split, cfg.train.policy_epochs,
-                           cfg.train.policy_lr, progress, runtime, cfg.train.policy_weight_decay)
+                           cfg.train.policy_lr, cfg.train.policy_weight_decay, progress, runtime)
     head = cfg.head
 
     def step_loss(batch: dict, epoch: int):
