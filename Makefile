@@ -22,8 +22,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests
 
-# the benchmarks that analyse a trained run (state_reliance.py RUN HELDOUT, coverage.py RUN) need one
-RUN_ANALYSES = benchmarks/state_reliance.py benchmarks/coverage.py
+# the benchmarks that analyse a trained run (state_reliance.py RUN HELDOUT, coverage.py RUN,
+# eval_speed.py RUN) need one
+RUN_ANALYSES = benchmarks/state_reliance.py benchmarks/coverage.py benchmarks/eval_speed.py
 
 bench: $(STAMP)
 	for b in $(filter-out $(RUN_ANALYSES),$(wildcard benchmarks/*.py)); do $(BIN)/python $$b --quick || exit 1; done

@@ -1,4 +1,5 @@
-"""`--eval-workers N`: episodes in simulator processes with batched planning give a serial run's records."""
+"""`--eval-workers N`: episodes in simulator processes with batched planning give a serial run's records (a tiny
+model: a trained one's batched plans round differently, see benchmarks/eval_speed.py)."""
 
 import json
 

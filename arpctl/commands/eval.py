@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (CUDA when there is one), cpu, cuda or cuda:N [auto]")
     p.add_argument("--eval-workers", type=int, default=0, metavar="N",
                    help="run episodes in N simulator processes (one renderer each) and plan for all of "
-                        "them in one policy batch; the records are those of a serial run [0: in this process]")
+                        "them in one policy batch; the same episodes as a serial run (batched plans round their "
+                        "floats differently) [0: in this process]")
     p.add_argument("--no-progress", action="store_true")
 
 
