@@ -66,6 +66,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, nargs="+", default=[0, 2, 4])
     p.add_argument("--copies", type=int, default=2, help="evaluations running side by side [2]")
     args = p.parse_args()
+    for name in ("episodes", "copies"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name}: expected at least 1, got {getattr(args, name)}")
     if 0 not in args.workers:
         args.workers = [0, *args.workers]  # the serial round is the baseline of every ratio
     rounds = [one_round(args, w) for w in args.workers]
