@@ -330,6 +330,9 @@ class TrainConfig:
     policy_lr: float = 1e-3
     weight_decay: float = 1e-4        # Stage I's
     policy_weight_decay: float = 1e-4  # Stage II's (ARP's prior and head, or BC)
+    # Stage II acts with an exponential moving average of its weights at this per-step decay (0 = the
+    # last step's weights); see arpctl/train/ema.py
+    policy_ema: float = 0.0
     min_lr_ratio: float = 0.1         # cosine to lr * ratio
     grad_clip: float = 1.0
     val_episodes: int = 1             # episodes held out for validation metrics
@@ -352,7 +355,7 @@ class TrainConfig:
     RANGES: ClassVar[dict] = {
         "seed": NON_NEGATIVE, "history": POSITIVE, "batch_size": POSITIVE, "tokenizer_epochs": POSITIVE,
         "policy_epochs": POSITIVE, "lr": ABOVE_ZERO, "policy_lr": ABOVE_ZERO, "weight_decay": Range(0.0),
-        "policy_weight_decay": Range(0.0),
+        "policy_weight_decay": Range(0.0), "policy_ema": Range(0.0, 1.0, high_open=True),
         "min_lr_ratio": Range(0.0, 1.0), "grad_clip": Range(0.0), "val_episodes": NON_NEGATIVE,
         "precision": Choice(PRECISIONS), "threads": NON_NEGATIVE, "steps_per_epoch": NON_NEGATIVE,
         "eval_every": NON_NEGATIVE, "eval_episodes": POSITIVE, "execute_steps": POSITIVE,
@@ -365,14 +368,16 @@ class TrainConfig:
 
     @staticmethod
     def upgrade(data: dict) -> dict:
-        """Read a config written before `precision` existed (`bf16: true|false`), or before Stage II
-        had a weight decay of its own (both stages then used `weight_decay`).
+        """Read a config written before `precision` existed (`bf16: true|false`), before Stage II
+        had a weight decay of its own (both stages then used `weight_decay`), or before Stage II
+        could average its weights (it acted with the last step's, `policy_ema` 0).
 
         `true` was the default every run wrote, meant as "the fast path", so it reads as auto
         (bf16 exactly where the hardware has it); `false` came from --no-bf16 and reads as fp32.
         """
         if "policy_weight_decay" not in data and "weight_decay" in data:
             data = {**data, "policy_weight_decay": data["weight_decay"]}
+        data = {"policy_ema": 0.0, **data}
         if "bf16" not in data:
             return data
         data = dict(data)
@@ -483,7 +488,8 @@ FLAGS = {
     "history": ("train", "history"), "batch_size": ("train", "batch_size"), "seed": ("train", "seed"),
     "tokenizer_epochs": ("train", "tokenizer_epochs"), "policy_epochs": ("train", "policy_epochs"),
     "lr": ("train", "lr"), "policy_lr": ("train", "policy_lr"),
-    "policy_weight_decay": ("train", "policy_weight_decay"), "val_episodes": ("train", "val_episodes"),
+    "policy_weight_decay": ("train", "policy_weight_decay"), "policy_ema": ("train", "policy_ema"),
+    "val_episodes": ("train", "val_episodes"),
     "steps_per_epoch": ("train", "steps_per_epoch"), "threads": ("train", "threads"),
     "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
     "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),

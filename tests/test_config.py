@@ -181,3 +181,12 @@ def test_bc_builds_its_transformer_with_its_own_dropout():
     cfg = RunConfig()
     cfg.prior.dropout, cfg.prior.bc_dropout = 0.3, 0.05
     assert {block.attn.dropout for block in BCPolicy(cfg, meta).blocks} == {0.05}
+
+
+def test_configs_written_before_the_weight_average_resume_without_it():
+    cfg = RunConfig()
+    cfg.train.policy_ema = 0.99
+    doc = to_dict(cfg)
+    assert from_dict(RunConfig, doc).train.policy_ema == 0.99
+    del doc["train"]["policy_ema"]
+    assert from_dict(RunConfig, doc).train.policy_ema == 0.0

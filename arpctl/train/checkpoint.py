@@ -47,15 +47,20 @@ def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tens
 
 
 def save_stage(folder: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None,
-               state: dict, save_rng: bool = True, rng: dict[str, torch.Tensor] | None = None) -> None:
+               state: dict, save_rng: bool = True, rng: dict[str, torch.Tensor] | None = None,
+               live: dict[str, torch.Tensor] | None = None) -> None:
     """Write model + optimizer + RNG states + state.json into `folder`, replacing any older one atomically.
 
     The RNG state is what makes a resumed run end with the same weights as an uninterrupted one;
-    `rng` names the states to keep (default: this process's torch CPU RNG as "torch").
+    `rng` names the states to keep (default: this process's torch CPU RNG as "torch"). With a
+    weight average, `model` holds the averaged weights and `live` the training weights, which a
+    resumed run goes on from (live.safetensors).
     """
     with atomic_dir(folder, force=True) as tmp:
         weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         _write_tensors(weights, tmp / "model.safetensors", folder)
+        if live is not None:
+            _write_tensors(live, tmp / LIVE, folder)
         meta = dict(state)
         if optimizer is not None:
             tensors, skeleton = _flatten_optimizer(optimizer)
@@ -84,6 +89,14 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
 
 def _first_line(err: BaseException) -> str:
     return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+
+
+LIVE = "live.safetensors"
+
+
+def load_live_weights(folder: Path) -> dict[str, torch.Tensor]:
+    """The training weights saved beside a stage's averaged ones (see `save_stage`)."""
+    return _read_tensors(Path(folder) / LIVE)
 
 
 def load_weights(folder: Path, model: torch.nn.Module, strict: bool = True) -> None:

@@ -7,6 +7,7 @@ with each epoch's checkpoint, so `--resume` ends with the same weights as an uni
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -18,7 +19,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from arpctl.train.checkpoint import load_stage, restore_rng, save_stage, stage_state
+from arpctl.train.checkpoint import load_live_weights, load_stage, restore_rng, save_stage, stage_state
+from arpctl.train.ema import WeightAverage
 from arpctl.train.optimizer import adamw
 from arpctl.train.devices import to_device
 from arpctl.train.distributed import (average_gradients, barrier, broadcast_buffers, broadcast_parameters,
@@ -113,7 +115,7 @@ class StageTrainer:
 
     def __init__(self, run_dir: Path, stage: str, model: torch.nn.Module, cfg: RunConfig, ds, split: Split,
                  epochs: int, lr: float, weight_decay: float, progress: bool = True,
-                 runtime: Runtime | None = None):
+                 runtime: Runtime | None = None, ema_decay: float = 0.0):
         self.runtime = runtime or cpu_runtime()
         self.ranks, self.device = self.runtime.ranks, self.runtime.device
         self.run_dir, self.stage, self.model, self.cfg = run_dir, stage, model.to(self.device), cfg
@@ -121,6 +123,8 @@ class StageTrainer:
         self.progress = progress and self.ranks.main
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.optimizer = adamw(self.params, lr, weight_decay, self.device)
+        # validation, evaluation and every checkpoint's model.safetensors use the averaged weights
+        self.average = WeightAverage(self.model, ema_decay) if ema_decay > 0 else None
         self.scaler = self.runtime.precision.grad_scaler()
         self.folder = run_dir / stage
         n = len(split.train)
@@ -165,6 +169,8 @@ class StageTrainer:
             raise UsageError(f"{self.folder}: trained with {saved_world} process(es); resume it with "
                              f"--nproc {saved_world} (got {self.ranks.world})")
         restore_rng(self.folder, self.ranks.rank, self.device)
+        if self.average is not None:
+            self.average.restore(load_live_weights(self.folder))
         if self.scaler is not None and "grad_scaler" in state:
             self.scaler.load_state_dict(state["grad_scaler"])
         return state["epoch"], state["step"], state
@@ -203,11 +209,16 @@ class StageTrainer:
             broadcast_buffers(self.model)
         return loss, entry
 
+    def _averaged(self):
+        return self.average.applied() if self.average is not None else contextlib.nullcontext()
+
     def run(self, step_loss: Callable[[dict, int], tuple[torch.Tensor, dict]],
             validate: Callable[[int], dict], after_epoch: Callable[[int], dict] | None = None) -> dict:
         start_epoch, step, state = self._resume()
         if state is not None:
             if state.get("done"):
+                if self.average is not None:
+                    self.average.apply_for_good()
                 return state
             log.info("%s: resuming %s at epoch %d/%d", self.run_dir, self.stage, start_epoch, self.epochs)
         elif self.ranks.active:
@@ -233,6 +244,8 @@ class StageTrainer:
                         loss, entry = self._step(batch, epoch, step_loss)
                     except FloatingPointError as err:
                         raise FloatingPointError(f"{err} at step {step}") from None
+                    if self.average is not None:
+                        self.average.update(step)
                     step += 1
                     entry["loss"] = loss.item()
                     logs.append(entry)
@@ -244,19 +257,24 @@ class StageTrainer:
                 rng = self._rng_states()
                 record = {}
                 if self.ranks.main:
-                    record = {"stage": self.stage, "epoch": epoch + 1, "step": step,
-                              "time_s": round(time.monotonic() - t0, 3), "lr": self.optimizer.param_groups[0]["lr"],
-                              **{f"train/{k}": v for k, v in train_logs.items()},
-                              **{f"val/{k}": v for k, v in validate(epoch).items()}}
-                    if after_epoch is not None:
-                        record.update(after_epoch(epoch))
-                    append_metrics(self.run_dir, record)
-                    bar.set(**{k.replace("/", "_"): v for k, v in record.items() if k in self._shown})
-                    extra = {"grad_scaler": self.scaler.state_dict()} if self.scaler is not None else {}
-                    save_stage(self.folder, self.model, self.optimizer,
-                               {"epoch": epoch + 1, "step": step, "done": epoch + 1 == self.epochs,
-                                "world_size": self.ranks.world, "metrics": record, **extra}, rng=rng)
+                    with self._averaged():  # the averaged weights are validated, evaluated and saved
+                        record = {"stage": self.stage, "epoch": epoch + 1, "step": step,
+                                  "time_s": round(time.monotonic() - t0, 3),
+                                  "lr": self.optimizer.param_groups[0]["lr"],
+                                  **{f"train/{k}": v for k, v in train_logs.items()},
+                                  **{f"val/{k}": v for k, v in validate(epoch).items()}}
+                        if after_epoch is not None:
+                            record.update(after_epoch(epoch))
+                        append_metrics(self.run_dir, record)
+                        bar.set(**{k.replace("/", "_"): v for k, v in record.items() if k in self._shown})
+                        extra = {"grad_scaler": self.scaler.state_dict()} if self.scaler is not None else {}
+                        save_stage(self.folder, self.model, self.optimizer,
+                                   {"epoch": epoch + 1, "step": step, "done": epoch + 1 == self.epochs,
+                                    "world_size": self.ranks.world, "metrics": record, **extra}, rng=rng,
+                                   live=self.average.live_weights() if self.average is not None else None)
                 barrier(self.ranks)  # nobody reads the checkpoint (or starts Stage II) before rank 0 wrote it
+        if self.average is not None:
+            self.average.apply_for_good()
         return {"epoch": self.epochs, "step": step, "done": True, "metrics": record}
 
     _shown = ("val/recon_l1", "train/recon_l1", "train/retrieval_top1", "train/token_acc", "val/token_acc",
@@ -304,7 +322,8 @@ def train_policy(run_dir: Path, cfg: RunConfig, ds, meta: DatasetMeta, split: Sp
     torch.manual_seed(cfg.train.seed + 1)
     policy = build_policy(cfg, meta, skill)
     trainer = StageTrainer(run_dir, "policy", policy, cfg, ds, split, cfg.train.policy_epochs,
-                           cfg.train.policy_lr, cfg.train.policy_weight_decay, progress, runtime)
+                           cfg.train.policy_lr, cfg.train.policy_weight_decay, progress, runtime,
+                           ema_decay=cfg.train.policy_ema)
     head = cfg.head
 
     def step_loss(batch: dict, epoch: int):

@@ -93,6 +93,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s2.add_argument("--policy-lr", type=float, help="Stage II learning rate [1e-3]")
     s2.add_argument("--policy-weight-decay", type=float, metavar="WD",
                     help="Stage II AdamW weight decay (ARP's prior and head, or BC) [1e-4]")
+    s2.add_argument("--policy-ema", type=float, metavar="DECAY",
+                    help="validate, evaluate and keep an exponential moving average of the Stage II weights, "
+                         "at this per-step decay; 0 = the last step's weights [0]")
 
     c = p.add_argument_group("data, schedule and evaluation")
     c.add_argument("--history", type=int, help="observation frames h [1]")

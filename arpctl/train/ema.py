@@ -1,0 +1,64 @@
+"""An exponential moving average of a model's parameters, the weights a trained policy acts with.
+
+Stage II trains at a learning rate of 1e-3 on a few thousand steps of ten demos: the last step's
+weights carry that step's batch noise, an average over the last few hundred steps does not
+(Diffusion Policy and ACT act with such an average). Early steps get a shorter memory, so the
+average never drags the random initial weights along: decay_t = min(decay, (1 + t) / (10 + t)).
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+import torch
+
+
+class WeightAverage:
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"EMA decay must lie in (0, 1), got {decay}")
+        self.model, self.decay = model, decay
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.shadow = [p.detach().clone() for p in self.params]
+
+    def decay_at(self, step: int) -> float:
+        return min(self.decay, (1 + step) / (10 + step))
+
+    @torch.no_grad()
+    def update(self, step: int) -> None:
+        """Fold in the weights after optimizer step `step` (counted from 0)."""
+        torch._foreach_lerp_(self.shadow, [p.detach() for p in self.params], 1.0 - self.decay_at(step))
+
+    @torch.no_grad()
+    def _swap(self) -> None:
+        for p, s in zip(self.params, self.shadow):
+            live = p.detach().clone()
+            p.copy_(s)
+            s.copy_(live)
+
+    @contextmanager
+    def applied(self):
+        """The model holds the averaged weights inside the block and its training weights again after."""
+        self._swap()
+        try:
+            yield
+        finally:
+            self._swap()
+
+    def apply_for_good(self) -> None:
+        """Leave the averaged weights in the model (training is over)."""
+        self._swap()
+
+    def live_weights(self) -> dict[str, torch.Tensor]:
+        """The training weights while `applied` is active (they sit in the shadow then), by parameter name."""
+        names = {id(p): n for n, p in self.model.named_parameters()}
+        return {names[id(p)]: s.detach().cpu().contiguous() for p, s in zip(self.params, self.shadow)}
+
+    @torch.no_grad()
+    def restore(self, live: dict[str, torch.Tensor]) -> None:
+        """Resume: the model was loaded with the averaged weights; put them in the shadow and `live`
+        (the training weights saved beside them) back into the model."""
+        names = {id(p): n for n, p in self.model.named_parameters()}
+        for p, s in zip(self.params, self.shadow):
+            s.copy_(p.detach())
+            p.copy_(live[names[id(p)]])
