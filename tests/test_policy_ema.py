@@ -61,6 +61,8 @@ def test_the_average_is_saved_and_a_resumed_run_continues_it_exactly(demos, tmp_
     assert train(demos, tmp_path / "b", *opts) == 130
     assert json.loads((tmp_path / "b" / "policy" / "state.json").read_text())["epoch"] == 1
     monkeypatch.setattr(training, "to_tensors", real)
+    # the average is part of what is learnt: a resume may not change it
+    assert train(demos, tmp_path / "b", *opts[:-1], "0.5", "--resume") == 2
     assert train(demos, tmp_path / "b", *opts, "--resume") == 0
     assert_same_weights(policy, tmp_path / "b" / "policy")
     resumed_live = load_file(str(tmp_path / "b" / "policy" / "live.safetensors"))
