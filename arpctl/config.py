@@ -331,7 +331,8 @@ class TrainConfig:
     weight_decay: float = 1e-4        # Stage I's
     policy_weight_decay: float = 1e-4  # Stage II's (ARP's prior and head, or BC)
     # Stage II acts with an exponential moving average of its weights at this per-step decay (0 = the
-    # last step's weights); see arpctl/train/ema.py
+    # last step's weights). 0.995 against 0, 3 seeds: ARP -3.7 / +0.7 / +0.7 points on reach, sweep-into
+    # and assembly, BC lower on all three (CHANGELOG); see arpctl/train/ema.py
     policy_ema: float = 0.0
     min_lr_ratio: float = 0.1         # cosine to lr * ratio
     grad_clip: float = 1.0

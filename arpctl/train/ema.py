@@ -1,9 +1,10 @@
-"""An exponential moving average of a model's parameters, the weights a trained policy acts with.
+"""An exponential moving average of a model's parameters, for Stage II to act with (`--policy-ema`).
 
-Stage II trains at a learning rate of 1e-3 on a few thousand steps of ten demos: the last step's
-weights carry that step's batch noise, an average over the last few hundred steps does not
-(Diffusion Policy and ACT act with such an average). Early steps get a shorter memory, so the
-average never drags the random initial weights along: decay_t = min(decay, (1 + t) / (10 + t)).
+Stage II trains at a learning rate of 1e-3 for a few thousand steps on ten demos, so the last
+step's weights carry that step's batch noise; Diffusion Policy acts with such an average instead.
+Measured here at 0.995 it helped neither ARP nor BC (CHANGELOG), so it is off by default. Early
+steps get a shorter memory, so the average never drags the random initial weights along:
+decay_t = min(decay, (1 + t) / (10 + t)).
 """
 
 from __future__ import annotations
