@@ -74,3 +74,33 @@ def test_without_the_average_no_live_weights_are_written(demos, tmp_path):
     assert train(demos, tmp_path / "run", "--tokenizer-epochs", "1", "--policy-epochs", "1",
                  "--steps-per-epoch", "2") == 0
     assert not (tmp_path / "run" / "policy" / "live.safetensors").exists()
+
+
+def test_validation_and_the_saved_model_hold_the_average_of_every_step(demos, tmp_path, monkeypatch):
+    import arpctl.train.ema as ema
+    import arpctl.train.loop as training
+
+    real_update, real_evaluate = ema.WeightAverage.update, training.evaluate_in_batches
+    expected, seen = {}, {}
+
+    def fold_by_hand(self, step):
+        names = {id(p): n for n, p in self.model.named_parameters()}
+        if not expected:
+            expected.update({names[id(p)]: s.clone() for p, s in zip(self.params, self.shadow)})
+        decay = min(0.9, (1 + step) / (10 + step))
+        for p in self.params:
+            expected[names[id(p)]] = decay * expected[names[id(p)]] + (1 - decay) * p.detach()
+        real_update(self, step)
+
+    def remember_the_weights(fn, *args, **kwargs):
+        seen["weights"] = {k: v.detach().clone() for k, v in fn.__self__.state_dict().items()}
+        return real_evaluate(fn, *args, **kwargs)
+
+    monkeypatch.setattr(ema.WeightAverage, "update", fold_by_hand)
+    monkeypatch.setattr(training, "evaluate_in_batches", remember_the_weights)
+    assert train(demos, tmp_path / "run", "--tokenizer-epochs", "1", "--policy-epochs", "2",
+                 "--steps-per-epoch", "3", "--policy-ema", "0.9") == 0
+    saved = load_file(str(tmp_path / "run" / "policy" / "model.safetensors"))
+    assert expected and all(torch.allclose(saved[k], v, atol=1e-6) for k, v in expected.items())
+    # the last validation is the last policy epoch's: it ran on the average too
+    assert all(torch.allclose(seen["weights"][k], v, atol=1e-6) for k, v in expected.items())
