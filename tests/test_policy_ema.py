@@ -84,12 +84,11 @@ def test_validation_and_the_saved_model_hold_the_average_of_every_step(demos, tm
     expected, seen = {}, {}
 
     def fold_by_hand(self, step):
-        names = {id(p): n for n, p in self.model.named_parameters()}
         if not expected:
-            expected.update({names[id(p)]: s.clone() for p, s in zip(self.params, self.shadow)})
+            expected.update({n: s.clone() for n, s in zip(self.names, self.shadow)})
         decay = min(0.9, (1 + step) / (10 + step))
-        for p in self.params:
-            expected[names[id(p)]] = decay * expected[names[id(p)]] + (1 - decay) * p.detach()
+        for n, p in zip(self.names, self.params):
+            expected[n] = decay * expected[n] + (1 - decay) * p.detach()
         real_update(self, step)
 
     def remember_the_weights(fn, *args, **kwargs):

@@ -18,8 +18,9 @@ class WeightAverage:
     def __init__(self, model: torch.nn.Module, decay: float):
         if not 0.0 < decay < 1.0:
             raise ValueError(f"EMA decay must lie in (0, 1), got {decay}")
-        self.model, self.decay = model, decay
-        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.decay = decay
+        named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        self.names, self.params = [n for n, _ in named], [p for _, p in named]
         self.shadow = [p.detach().clone() for p in self.params]
 
     def decay_at(self, step: int) -> float:
@@ -52,14 +53,12 @@ class WeightAverage:
 
     def live_weights(self) -> dict[str, torch.Tensor]:
         """The training weights while `applied` is active (they sit in the shadow then), by parameter name."""
-        names = {id(p): n for n, p in self.model.named_parameters()}
-        return {names[id(p)]: s.detach().cpu().contiguous() for p, s in zip(self.params, self.shadow)}
+        return {n: s.detach().cpu().contiguous() for n, s in zip(self.names, self.shadow)}
 
     @torch.no_grad()
     def restore(self, live: dict[str, torch.Tensor]) -> None:
         """Resume: the model was loaded with the averaged weights; put them in the shadow and `live`
         (the training weights saved beside them) back into the model."""
-        names = {id(p): n for n, p in self.model.named_parameters()}
-        for p, s in zip(self.params, self.shadow):
+        for n, p, s in zip(self.names, self.params, self.shadow):
             s.copy_(p.detach())
-            p.copy_(live[names[id(p)]])
+            p.copy_(live[n])
