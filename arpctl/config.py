@@ -431,9 +431,20 @@ class RunConfig:
             section.validate()
         if self.policy == "bc" and self.stage == "tokenizer":
             raise UsageError("--policy bc has no tokenizer: --stage tokenizer does not apply")
+        if self.train.freeze_vision:
+            self._check_there_is_a_vision_encoder_to_freeze()
         if self.train.execute_steps > self.tokenizer.horizon:
             raise ConfigError("train.execute_steps", f"{self.train.execute_steps} exceeds the chunk length "
                                                      f"(--horizon) {self.tokenizer.horizon}")
+
+    def _check_there_is_a_vision_encoder_to_freeze(self) -> None:
+        # Stage I trains a camera encoder only for alignment or the obs-cond decoder; without either,
+        # Stage II's would start from random weights and a frozen one would never learn
+        if self.policy == "bc":
+            raise UsageError("--freeze-vision: --policy bc has no Stage I vision encoder to freeze")
+        if self.align.weight <= 0 and self.tokenizer.decoder != "obs-cond":
+            raise ConfigError("train.freeze_vision", "Stage I trains no vision encoder without alignment "
+                                                     "(align.weight 0) or the obs-cond decoder: nothing to freeze")
 
 
 # QueST's sizes (pairlab/QueST config/algo/quest.yaml, config/train_base.yaml; shared/REFERENCE.md),

@@ -407,3 +407,30 @@ def test_code_smoothing_and_expected_decoding_train_and_decode_what_they_say(dem
     policy.cfg.prior.code_smoothing = 0.0
     _, logs = policy.loss(batch, refine_weight=1.0)
     torch.testing.assert_close(torch.tensor(logs["prior_loss"]), one_hot, atol=1e-4, rtol=1e-4)
+
+
+def _camera_weights(stage_folder):
+    return {k: v for k, v in weights(stage_folder).items() if k.startswith("obs_encoder.") and ".vision." in k}
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_freeze_vision_keeps_stage_ones_aligned_camera_encoder(demos, tokenizer_run, tmp_path, freeze):
+    run = tmp_path / "run"
+    assert train(demos, run, "--stage", "policy", "--tokenizer-from", str(tokenizer_run),
+                 "--tokenizer-epochs", "2", "--steps-per-epoch", "3", "--policy-epochs", "2",
+                 *(["--freeze-vision"] if freeze else [])) == 0
+    aligned, trained = _camera_weights(tokenizer_run / "tokenizer"), _camera_weights(run / "policy")
+    assert aligned and aligned.keys() == trained.keys()
+    # Stage II starts from the aligned encoder either way; only a frozen one ends where it started
+    same = [torch.equal(aligned[k], trained[k]) for k in aligned]
+    assert all(same) if freeze else not all(same)
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--align-weight", "0"], "train.freeze_vision"),
+    (["--policy", "bc"], "--policy bc"),
+])
+def test_freeze_vision_without_a_stage_one_camera_encoder_is_refused(demos, tmp_path, capsys, options, message):
+    assert train(demos, tmp_path / "run", "--freeze-vision", *options) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
