@@ -166,6 +166,9 @@ class VisionConfig:
     # before; N > 0 = N learnt keypoint maps (a 1x1 conv, then a softmax with a learnt temperature)
     keypoints: int = 0
     keypoint_stage: int = -1          # the conv stage whose map they read (-1: the last)
+    # CoordConv (Liu et al. 2018): two channels holding each pixel's (x, y) in [-1, 1] join the image
+    # at the first conv, so a filter can respond to where a thing is as well as what it is
+    coord_channels: bool = False
 
     SECTION: ClassVar[str] = "vision"
     RANGES: ClassVar[dict] = {"channels": POSITIVE, "visual_dim": POSITIVE, "state_dim_hidden": POSITIVE,
@@ -182,9 +185,11 @@ class VisionConfig:
     @staticmethod
     def upgrade(data: dict) -> dict:
         """A config written before `activation` existed had a Mish CNN, one written before
-        `state_dropout` trained with every state, and one written before `keypoints` read its keypoints
-        from the last map's features: each loads (and resumes) so whatever the default."""
-        return {"activation": "mish", "state_dropout": 0.0, "keypoints": 0, "keypoint_stage": -1, **data}
+        `state_dropout` trained with every state, one written before `keypoints` read its keypoints
+        from the last map's features, and one written before `coord_channels` saw the image alone: each
+        loads (and resumes) so whatever the default."""
+        return {"activation": "mish", "state_dropout": 0.0, "keypoints": 0, "keypoint_stage": -1,
+                "coord_channels": False, **data}
 
 
 @dataclass

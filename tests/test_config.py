@@ -132,6 +132,15 @@ def test_configs_written_before_learnt_keypoints_rebuild_the_softmax_over_featur
     assert (vision.keypoints, vision.keypoint_stage) == (16, 2)
 
 
+def test_configs_written_before_coordinate_channels_load_without_them():
+    doc = to_dict(RunConfig())
+    del doc["vision"]["coord_channels"]
+    assert from_dict(RunConfig, doc).vision.coord_channels is False
+    cfg = RunConfig()
+    cfg.vision.coord_channels = True
+    assert from_dict(RunConfig, to_dict(cfg)).vision.coord_channels is True
+
+
 def test_keypoint_stage_outside_the_cnn_names_the_field_and_the_range():
     cfg = RunConfig()
     cfg.vision.keypoint_stage = len(cfg.vision.channels)

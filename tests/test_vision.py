@@ -4,7 +4,8 @@ import torch
 from arpctl.config import VisionConfig
 from arpctl.util.errors import UsageError
 from arpctl.models.observation import ObservationEncoder
-from arpctl.models.vision import Float32GroupNorm, ImageAugmentation, LearntKeypoints, Mish, VisionEncoder
+from arpctl.models.vision import (Float32GroupNorm, ImageAugmentation, LearntKeypoints, Mish, VisionEncoder,
+                                  pixel_coordinates)
 
 SMALL = VisionConfig(channels=(8, 16), visual_dim=24, state_dim_hidden=16)
 
@@ -92,12 +93,12 @@ def test_learnt_keypoints_read_the_named_stage_and_train_their_temperature():
     assert plain.out.in_features == 2 * 16 + 32
 
 
-@pytest.mark.parametrize("keypoints", [0, 8])
-def test_vision_encoder_learns_where_a_dot_is(keypoints):
+@pytest.mark.parametrize("keypoints, coords", [(0, False), (8, False), (0, True)])
+def test_vision_encoder_learns_where_a_dot_is(keypoints, coords):
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
     enc = VisionEncoder(VisionConfig(channels=(8, 16), visual_dim=2, shift_pixels=0, color_jitter=0.0,
-                                     keypoints=keypoints), (32, 32))
+                                     keypoints=keypoints, coord_channels=coords), (32, 32))
     opt = torch.optim.AdamW(enc.parameters(), lr=3e-3)
 
     def batch(n):
@@ -224,3 +225,24 @@ def test_groupnorm_and_mish_compute_in_float32_under_bf16_autocast():
     torch.testing.assert_close(norm(x), stock(x.float()))
     y.sum().backward()
     assert x.grad is not None and x.grad.dtype == torch.bfloat16
+
+
+def test_pixel_coordinates_run_from_minus_one_to_one_across_the_image():
+    grid = pixel_coordinates(torch.zeros(3, 5, 4, 6))
+    assert grid.shape == (3, 2, 4, 6)
+    assert torch.equal(grid[0, 0, 2], torch.linspace(-1, 1, 6))      # x along a row
+    assert torch.equal(grid[1, 1, :, 3], torch.linspace(-1, 1, 4))   # y down a column
+
+
+def test_coordinate_channels_join_the_image_at_the_first_conv():
+    torch.manual_seed(0)
+    x = images(2, 16, 20)
+    for coords in (False, True):
+        enc = VisionEncoder(VisionConfig(channels=(8, 16), coord_channels=coords), (16, 20)).train()
+        seen = []
+        enc.stages[0].down[0].register_forward_hook(lambda module, args, out: seen.append(args[0]))
+        enc(x)
+        assert seen[0].shape == (2, 5 if coords else 3, 16, 20)
+        if coords:
+            # after the random shift: coordinates say where a pixel is in the frame, not in the scene
+            assert torch.equal(seen[0][:, 3:], pixel_coordinates(seen[0]))

@@ -147,6 +147,15 @@ class LearntKeypoints(nn.Module):
         return self.softmax(self.maps(x.float()) / self.log_temperature.exp())
 
 
+def pixel_coordinates(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) -> (B, 2, H, W): each pixel's column and row, from -1 to 1 across the image."""
+    b, _, h, w = x.shape
+    ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
+    xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
+    grid = torch.stack([xs.expand(h, w), ys[:, None].expand(h, w)])
+    return grid.expand(b, 2, h, w)
+
+
 class VisionEncoder(nn.Module):
     """uint8 (B, H, W, 3) -> (B, cfg.visual_dim). Augments only in training mode.
 
@@ -162,7 +171,8 @@ class VisionEncoder(nn.Module):
         self.image_size = tuple(image_size) if image_size else None
         self.visual_dim = cfg.visual_dim
         self.augment = ImageAugmentation(self.image_size, cfg.shift_pixels, cfg.color_jitter)
-        chans = (3,) + tuple(cfg.channels)
+        self.coord_channels = cfg.coord_channels
+        chans = (5 if cfg.coord_channels else 3,) + tuple(cfg.channels)
         self.stages = nn.Sequential(*[ConvStage(a, b, cfg.activation) for a, b in zip(chans[:-1], chans[1:])])
         self.keypoint_stage = cfg.keypoint_stage % len(cfg.channels)
         read = cfg.channels[self.keypoint_stage]
@@ -176,6 +186,8 @@ class VisionEncoder(nn.Module):
             raise UsageError(f"images: expected {self.image_size[0]}x{self.image_size[1]} pixels, "
                              f"got {x.shape[2]}x{x.shape[3]}")
         x = (self.augment(x) - 0.5) / 0.5
+        if self.coord_channels:
+            x = torch.cat([x, pixel_coordinates(x)], dim=1)
         for index, stage in enumerate(self.stages):
             x = stage(x)
             if index == self.keypoint_stage:
