@@ -442,12 +442,16 @@ class RunConfig:
             raise ConfigError("train.execute_steps", f"{self.train.execute_steps} exceeds the chunk length "
                                                      f"(--horizon) {self.tokenizer.horizon}")
 
+    @property
+    def stage_one_trains_vision(self) -> bool:
+        """Stage I trains a camera encoder only for alignment or the obs-cond decoder."""
+        return self.align.weight > 0 or self.tokenizer.decoder == "obs-cond"
+
     def _check_there_is_a_vision_encoder_to_freeze(self) -> None:
-        # Stage I trains a camera encoder only for alignment or the obs-cond decoder; without either,
-        # Stage II's would start from random weights and a frozen one would never learn
+        # without Stage I's encoder, Stage II's would start from random weights and, frozen, never learn
         if self.policy == "bc":
             raise UsageError("--freeze-vision: --policy bc has no Stage I vision encoder to freeze")
-        if self.align.weight <= 0 and self.tokenizer.decoder != "obs-cond":
+        if not self.stage_one_trains_vision:
             raise ConfigError("train.freeze_vision", "Stage I trains no vision encoder without alignment "
                                                      "(align.weight 0) or the obs-cond decoder: nothing to freeze")
 

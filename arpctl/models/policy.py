@@ -87,7 +87,7 @@ class SkillModel(nn.Module):
         tok_cfg.action_dim = meta.action_dim
         self.obs_cond = tok_cfg.decoder == "obs-cond"
         self.aligned = cfg.align.weight > 0
-        needs_obs = self.obs_cond or self.aligned
+        needs_obs = cfg.stage_one_trains_vision
         if needs_obs and not meta.cameras:
             raise ValueError("alignment and the obs-cond decoder need a dataset with camera images")
         tok_cfg.obs_dim = cfg.vision.visual_dim if self.obs_cond else 0
