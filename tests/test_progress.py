@@ -43,3 +43,21 @@ def test_rate_and_eta_are_the_whole_runs_when_work_finishes_rarely(monkeypatch):
     seconds_per_cell = float(re.search(r"([\d.]+)s/cell", last).group(1))
     assert 900 < seconds_per_cell < 1000, last  # 1990 s for 2 cells
     assert "<2:46:" in last or "<2:45:" in last, last  # 10 cells left at ~995 s each
+
+
+def test_a_bar_open_elsewhere_does_not_put_escapes_in_a_log():
+    """tqdm gives a bar opened while another is open a lower row and moves the cursor there: in a
+    log of whole lines that came out as `\\x1b[A` and blank lines (it made this file's tests flaky
+    when another test in the same worker left a bar open)."""
+    from tqdm import tqdm
+
+    other = tqdm(total=5, file=io.StringIO())
+    try:
+        stream = io.StringIO()
+        with Progress(10, "train", stream=stream) as bar:
+            bar.update(10)
+        text = stream.getvalue()
+        assert "\x1b" not in text, repr(text)
+        assert text.splitlines()[-1].startswith("train: 100%"), repr(text)
+    finally:
+        other.close()

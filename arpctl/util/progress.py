@@ -42,10 +42,12 @@ class Progress:
         self.postfix: dict[str, object] = {}
         # miniters=0: every update (even of 0) redraws once the interval has passed. smoothing=0: the
         # rate is the run's average; tqdm's moving average over redraws counts each refresh of a long
-        # wait as a step of no work, which made an ablation of 16-minute cells read 10 s/cell
+        # wait as a step of no work, which made an ablation of 16-minute cells read 10 s/cell.
+        # position=0 off a terminal: a log of whole lines has no rows to move between, and tqdm would
+        # otherwise give a bar opened beside another one a lower row and write cursor-up escapes
         self._bar = tqdm(total=total or None, desc=desc or None, unit=unit, file=stream if tty else _Lines(stream),
                          disable=not enabled, mininterval=0.1 if tty else log_every, miniters=0, smoothing=0,
-                         dynamic_ncols=tty, ascii=None if tty else True)
+                         dynamic_ncols=tty, ascii=None if tty else True, position=None if tty else 0)
 
     @property
     def n(self) -> int:
