@@ -312,6 +312,7 @@ class HeadConfig:
 
 
 PRECISIONS = ("auto", "bf16", "fp16", "fp32")
+EVAL_ASYNC = ("auto", "on", "off")
 
 
 @dataclass
@@ -353,6 +354,9 @@ class TrainConfig:
     eval_episodes: int = 20
     eval_task: str = ""
     eval_workers: int = 0             # simulator processes for evaluation (0 or 1 = in this process)
+    # evaluations during training in a process of their own while training goes on (evaluate/background.py):
+    # auto = on a CPU with a spare core for them (at least twice `threads` cores), one simulator, no torchrun
+    eval_async: str = "auto"          # auto | on | off
     # actions executed per chunk before re-planning (QueST: 8; measured on drawer-open-v3, same 20
     # seeds, same run: 4 succeeded 75%, 8 succeeded 50%: closing the loop sooner corrects drift)
     execute_steps: int = 4
@@ -365,12 +369,16 @@ class TrainConfig:
         "min_lr_ratio": Range(0.0, 1.0), "grad_clip": Range(0.0), "val_episodes": NON_NEGATIVE,
         "precision": Choice(PRECISIONS), "threads": NON_NEGATIVE, "steps_per_epoch": NON_NEGATIVE,
         "eval_every": NON_NEGATIVE, "eval_episodes": POSITIVE, "execute_steps": POSITIVE,
-        "eval_workers": NON_NEGATIVE,
+        "eval_workers": NON_NEGATIVE, "eval_async": Choice(EVAL_ASYNC),
     }
 
     def validate(self) -> None:
         check_section(self)
         check_device_name(self.device)
+        if self.eval_async == "on" and self.eval_workers > 1:
+            # the background process is a daemon, which may not start simulator processes of its own
+            raise ConfigError("train.eval_async", f"on cannot be combined with eval_workers {self.eval_workers} "
+                                                  "(evaluate in the background on one simulator, or in workers here)")
 
     @staticmethod
     def upgrade(data: dict) -> dict:
@@ -515,13 +523,14 @@ FLAGS = {
     "eval_every": ("train", "eval_every"), "eval_episodes": ("train", "eval_episodes"),
     "eval_task": ("train", "eval_task"), "execute_steps": ("train", "execute_steps"),
     "precision": ("train", "precision"), "device": ("train", "device"), "eval_workers": ("train", "eval_workers"),
+    "eval_async": ("train", "eval_async"),
 }
 FLAG_OF = {f"{section}.{key}": flag.replace("_", "-") for flag, (section, key) in FLAGS.items()}
 FLAG_OF.update({"stage": "stage", "policy": "policy"})
 # options that may change when a run is resumed: they do not change what is learned
 # (the device and the precision change how fast, and the last float digits)
 RESUMABLE = {"train.eval_every", "train.eval_episodes", "train.threads", "train.precision", "train.device",
-             "train.eval_workers"}
+             "train.eval_workers", "train.eval_async"}
 
 
 def to_dict(cfg: Any) -> dict:

@@ -40,6 +40,7 @@ def test_metaworld_rollout_reports_success_from_the_env(trained, tmp_path, capsy
         assert ep["success"] or ep["length"] == 500
         assert (videos / ep["video"].split("/")[-1]).stat().st_size > 1000
     assert summary["success_rate"] == sum(e["success"] for e in episodes) / 2
+    assert summary["mean_return"] == pytest.approx(sum(e["return"] for e in episodes) / 2, abs=1e-3)
     assert len({e["seed"] for e in episodes}) == 2
 
 

@@ -8,6 +8,7 @@ is being recorded.
 from __future__ import annotations
 
 import json
+import os
 from collections import deque
 from pathlib import Path
 from typing import Iterator
@@ -156,7 +157,9 @@ def summarize(records: list[dict]) -> dict:
     n = len(records)
     return {"episodes": n,
             "success_rate": sum(r["success"] for r in records) / n if n else 0.0,
-            "mean_length": float(np.mean([r["length"] for r in records])) if n else 0.0}
+            "mean_length": float(np.mean([r["length"] for r in records])) if n else 0.0,
+            # the episodes' reward, which tells apart two policies that both fail every episode
+            "mean_return": round(float(np.mean([r["return"] for r in records])), 3) if n else 0.0}
 
 
 def evaluate_policy(policy, env, task: str, episodes: int, seed: int, execute_steps: int,
@@ -195,19 +198,11 @@ def open_envs(env_factory, task: str, workers: int):
     return EvalWorkers(env_factory, task, workers) if workers > 1 else env_factory(task)
 
 
-class PeriodicEvaluator:
-    """Meta-World evaluation every N policy epochs (and after the last), logged to RUN/eval.jsonl."""
+class EvaluationLog:
+    """RUN/eval.jsonl: one summary line per evaluation during training, in epoch order."""
 
-    def __init__(self, run_dir: Path, task: str, every: int, episodes: int, seed: int, execute_steps: int,
-                 env_factory, progress: bool = True, workers: int = 0):
+    def __init__(self, run_dir: Path):
         self.path = Path(run_dir) / EVAL_FILE
-        self.task, self.every, self.episodes, self.seed = task, every, episodes, seed
-        self.execute_steps, self.env_factory, self.progress = execute_steps, env_factory, progress
-        self.workers = workers
-        self.env = None
-
-    def due(self, epoch: int, total_epochs: int) -> bool:
-        return self.every > 0 and (epoch % self.every == 0 or epoch == total_epochs)
 
     def history(self, before_epoch: int | None = None) -> list[dict]:
         records = read_jsonl(self.path)
@@ -218,19 +213,51 @@ class PeriodicEvaluator:
         kept = self.history(before_epoch=epoch)
         atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in kept).encode())
 
-    def evaluate(self, policy, epoch: int) -> dict:
-        if self.env is None:
-            # one simulator per process, reused: a second EGL context is the black-frame pitfall
-            self.env = open_envs(self.env_factory, self.task, self.workers)
-        records = list(evaluate_policy(policy, self.env, self.task, self.episodes, self.seed,
-                                       self.execute_steps, progress=self.progress))
-        # the per-episode outcomes (in evaluation-seed order) are what ablation tables bootstrap
-        summary = {"epoch": epoch, "task": self.task, **summarize(records),
-                   "successes": [int(r["success"]) for r in records]}
+    def append(self, summary: dict) -> dict:
+        """Log one evaluation; returns its rate and the run's top-5 score so far."""
         with open(self.path, "a") as f:
             f.write(json.dumps(summary) + "\n")
         rates = [r["success_rate"] for r in self.history()]
         return {"success_rate": summary["success_rate"], "score_top5": top5_score(rates)}
+
+
+def evaluation_summary(policy, env, task: str, epoch: int, episodes: int, seed: int, execute_steps: int,
+                       progress: bool = True) -> dict:
+    """One evaluation during training, as its eval.jsonl line."""
+    records = list(evaluate_policy(policy, env, task, episodes, seed, execute_steps, progress=progress))
+    # the per-episode outcomes (in evaluation-seed order) are what ablation tables bootstrap
+    return {"epoch": epoch, "task": task, **summarize(records), "successes": [int(r["success"]) for r in records]}
+
+
+class PeriodicEvaluator:
+    """Meta-World evaluation every N policy epochs (and after the last), logged to RUN/eval.jsonl.
+
+    It evaluates in the training process, which waits; BackgroundEvaluator (background.py) is the
+    same evaluations in a process of their own while training goes on."""
+
+    def __init__(self, run_dir: Path, task: str, every: int, episodes: int, seed: int, execute_steps: int,
+                 env_factory, progress: bool = True, workers: int = 0):
+        self.log = EvaluationLog(run_dir)
+        self.task, self.every, self.episodes, self.seed = task, every, episodes, seed
+        self.execute_steps, self.env_factory, self.progress = execute_steps, env_factory, progress
+        self.workers = workers
+        self.env = None
+
+    def due(self, epoch: int, total_epochs: int) -> bool:
+        return self.every > 0 and (epoch % self.every == 0 or epoch == total_epochs)
+
+    def history(self, before_epoch: int | None = None) -> list[dict]:
+        return self.log.history(before_epoch)
+
+    def forget_from(self, epoch: int) -> None:
+        self.log.forget_from(epoch)
+
+    def evaluate(self, policy, epoch: int) -> dict:
+        if self.env is None:
+            # one simulator per process, reused: a second EGL context is the black-frame pitfall
+            self.env = open_envs(self.env_factory, self.task, self.workers)
+        return self.log.append(evaluation_summary(policy, self.env, self.task, epoch, self.episodes, self.seed,
+                                                  self.execute_steps, self.progress))
 
     def close(self) -> None:
         if self.env is not None:
@@ -250,6 +277,28 @@ def make_evaluator(run_dir: Path, cfg, meta, progress: bool) -> PeriodicEvaluato
     if task not in meta.tasks:
         raise UsageError(f"--eval-task {task!r}: the dataset's tasks are {', '.join(meta.tasks)}")
     check_task(task)
+    if evaluates_in_background(cfg):
+        from arpctl.evaluate.background import BackgroundEvaluator
+
+        return BackgroundEvaluator(run_dir, cfg, meta, task, metaworld_env_factory(meta), progress)
     return PeriodicEvaluator(run_dir, task, cfg.train.eval_every, cfg.train.eval_episodes, cfg.train.seed,
                              cfg.train.execute_steps, metaworld_env_factory(meta), progress,
                              cfg.train.eval_workers)
+
+
+def available_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def evaluates_in_background(cfg) -> bool:
+    """train.eval_async: on, off, or auto = where the evaluations get cores of their own: training on
+    the CPU at `threads` threads with at least as many cores again, one simulator, not under torchrun."""
+    mode = cfg.train.eval_async
+    if mode != "auto":
+        return mode == "on"
+    from arpctl.train.devices import resolve_device
+    from arpctl.train.distributed import ranks_from_environment
+
+    threads = cfg.train.threads
+    return (threads > 0 and available_cores() >= 2 * threads and cfg.train.eval_workers <= 1
+            and not ranks_from_environment().active and resolve_device(cfg.train.device).type == "cpu")

@@ -112,6 +112,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--eval-task", help="Meta-World task to evaluate on [the dataset's task]")
     c.add_argument("--eval-workers", type=int, metavar="N",
                    help="evaluate in N simulator processes, planning for all of them in one batch [0]")
+    c.add_argument("--eval-async", choices=["auto", "on", "off"],
+                   help="run those evaluations in a process of their own while training goes on (same results; "
+                        "only the last is waited for); auto = on a CPU with cores to spare, at least twice "
+                        "--threads [auto]")
     c.add_argument("--execute-steps", type=int, help="actions executed per chunk before re-planning [4]")
 
 

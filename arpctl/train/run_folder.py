@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,20 @@ from arpctl.util.jsonl import read_jsonl
 CONFIG = "config.json"
 STAGES = ("tokenizer", "policy")
 EVAL_FILE = "eval.jsonl"  # one summary per evaluation during training
+# the weights of due epochs whose evaluation (in the background, evaluate/background.py) has not landed
+PENDING_DIR = "eval-pending"
+_SNAPSHOT = re.compile(r"epoch-(\d+)\.pt")
+
+
+def snapshot_path(run_dir: Path, epoch: int) -> Path:
+    return Path(run_dir) / PENDING_DIR / f"epoch-{epoch:06d}.pt"
+
+
+def pending_epochs(run_dir: Path) -> list[int]:
+    """Epochs whose weights wait for their evaluation, oldest first."""
+    folder = Path(run_dir) / PENDING_DIR
+    found = (_SNAPSHOT.fullmatch(p.name) for p in folder.iterdir()) if folder.is_dir() else ()
+    return sorted(int(m.group(1)) for m in found if m)
 
 
 def read_run_config(run_dir: Path) -> tuple[RunConfig, DatasetMeta, dict]:
@@ -105,7 +120,7 @@ def describe_run(run_dir: Path) -> dict:
                                                       if k in ("action_dim", "state_dim", "cameras", "image_shape",
                                                                "tasks", "fps")},
             "stages": stages,
-            "evaluations": {"count": len(evals),
+            "evaluations": {"count": len(evals), "pending": pending_epochs(run_dir),
                             "last_success_rate": evals[-1]["success_rate"] if evals else None,
                             "score_top5": top5_score([e["success_rate"] for e in evals]) if evals else None}}
 
@@ -128,4 +143,7 @@ def format_run(summary: dict) -> str:
     if evals["count"]:
         lines.append(f"  meta-world: {evals['count']} evaluations, last success {evals['last_success_rate']:.1%}, "
                      f"top-5 score {evals['score_top5']:.1%}")
+    if evals.get("pending"):
+        lines.append(f"  meta-world: the evaluations of epochs {', '.join(map(str, evals['pending']))} have not run "
+                     "(the run was stopped); --resume runs them")
     return "\n".join(lines)
