@@ -85,8 +85,8 @@ class BackgroundEvaluator(PeriodicEvaluator):
             else:
                 self.resubmit.append(pending)
         if self.resubmit:
-            log.info("eval: %d evaluation(s) a killed run left pending (epochs %s) run first",
-                     len(self.resubmit), ", ".join(map(str, self.resubmit)))
+            log.info("eval: first, the evaluations a stopped run left pending (epochs %s)",
+                     ", ".join(map(str, self.resubmit)))
 
     def evaluate(self, policy, epoch: int) -> dict:
         self._collect(wait=False)
@@ -131,7 +131,8 @@ class BackgroundEvaluator(PeriodicEvaluator):
                         continue
                     break
                 if kind == "error":
-                    raise ArpctlError(f"eval: the background evaluation of epoch {epoch} failed: {payload}")
+                    what = "could not start" if epoch is None else f"of epoch {epoch} failed"
+                    raise ArpctlError(f"eval: the background evaluation {what}: {payload}")
                 self.in_flight.remove(epoch)
                 result = payload
                 log.info("eval: epoch %d, success %.0f%% (top-5 score so far %.1f%%)", epoch,
