@@ -139,7 +139,9 @@ def run_cell(work: Path, task: str, seed: int, policy: str, args) -> dict:
                    "--tokenizer-epochs", str(args.tokenizer_epochs), "--policy-epochs", str(args.policy_epochs),
                    "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
                    "--no-plot", *(["--no-progress"] if not args.progress else []),
-                   *(["--threads", str(args.cell_threads)] if args.cell_threads else []), *args.extra])
+                   # with --jobs the cells share the cores out: no evaluation process beside each (CHANGELOG)
+                   *(["--threads", str(args.cell_threads), "--eval-async", "off"] if args.cell_threads else []),
+                   *args.extra])
     if code:
         raise SystemExit(f"train {policy} {task} seed {seed} failed ({code})")
     evals = read_jsonl(run / "eval.jsonl")

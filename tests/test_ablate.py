@@ -67,6 +67,9 @@ def test_tiny_ablation_runs_and_rerun_reuses_cells(spec, tmp_path, capsys):
     for seed in (0, 1):
         cfg = json.loads((out / "cells" / TASK / "irh" / f"seed-{seed}" / "config.json").read_text())
         assert cfg["config"]["head"]["name"] == "irh"
+        # two cells share the cores: one thread each, and no evaluation process beside each
+        assert cfg["config"]["train"]["threads"] == max(1, (os.cpu_count() or 1) // 2)
+        assert cfg["config"]["train"]["eval_async"] == "off"
     before = model_files(out)
     assert len(before) == 4 * 2  # 4 cells x (tokenizer + policy)
 

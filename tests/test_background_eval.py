@@ -56,26 +56,26 @@ def test_a_resumed_run_evaluates_what_a_killed_one_left_first(runs, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(runs / "on", run)
     evaluations = _lines(run / "eval.jsonl")
-    # killed after epoch 3's checkpoint: epoch 2's evaluation had not landed; epoch 4's snapshot was
-    # written but its checkpoint was not, so epoch 4 is trained again
+    # killed after epoch 3's checkpoint: the evaluations of epochs 2 and 3 had not landed; epoch 4's
+    # snapshot was written but its checkpoint was not, so epoch 4 is trained again
     (run / "eval.jsonl").write_text(json.dumps(evaluations[0]) + "\n")
     evaluator, policy = _evaluator(run, policy_epochs=4)
     snapshot_path(run, 2).parent.mkdir()
-    for epoch in (2, 4):
+    for epoch in (2, 3, 4):
         torch.save(policy.state_dict(), snapshot_path(run, epoch))
-    assert describe_run(run)["evaluations"]["pending"] == [2, 4]
-    assert "epochs 2, 4 have not run" in format_run(describe_run(run))
+    assert describe_run(run)["evaluations"]["pending"] == [2, 3, 4]
+    assert "epochs 2, 3, 4 have not run" in format_run(describe_run(run))
     try:
         evaluator.forget_from(4)
-        assert not snapshot_path(run, 4).exists() and evaluator.resubmit == [2]
-        result = evaluator.evaluate(policy, 4)  # the last epoch: waits for both
+        assert not snapshot_path(run, 4).exists() and evaluator.resubmit == [2, 3]
+        result = evaluator.evaluate(policy, 4)  # the last epoch: waits for all three
     finally:
         evaluator.close()
     lines = _lines(run / "eval.jsonl")
-    assert [e["epoch"] for e in lines] == [1, 2, 4]
-    # epochs 2 and 4 evaluated the same weights (the final ones) on the same seeds, so they agree
-    assert {k: v for k, v in lines[1].items() if k != "epoch"} == {k: v for k, v in lines[2].items() if k != "epoch"}
-    assert result["success_rate"] == lines[2]["success_rate"]
+    assert [e["epoch"] for e in lines] == [1, 2, 3, 4]
+    # epochs 2-4 evaluated the same weights (the final ones) on the same seeds, so they agree
+    assert len({json.dumps({k: v for k, v in e.items() if k != "epoch"}) for e in lines[1:]}) == 1
+    assert result["success_rate"] == lines[3]["success_rate"]
     assert not (run / PENDING_DIR).exists()
 
 

@@ -257,9 +257,13 @@ def _arpctl() -> list[str]:
 def cell_script(cell: Cell, arpctl: str, runtime: list[str] = (), threads: int | None = None) -> str:
     """The bash line that trains a cell (resuming it when it has a config) and scores it offline
     when it has no simulator. `arpctl` is inserted as written (a path, or `$ARPCTL` in a batch
-    script); `runtime` (e.g. --device cuda) reaches both commands and is not part of the plan."""
+    script); `runtime` (e.g. --device cuda) reaches both commands and is not part of the plan.
+    `threads`: the cell's share of the cores, when cells run side by side here."""
     folder = shlex.quote(str(cell.folder))
-    extra = list(runtime) + (["--threads", str(threads)] if threads else [])
+    # a share of the cores each: the cells fill them, and an evaluation process beside each would
+    # oversubscribe them (two reach cells side by side took longer so; CHANGELOG). --set wins over it.
+    shared = ["--threads", str(threads), "--eval-async", "off"] if threads else []
+    extra = list(runtime) + shared
     parts = [f"{arpctl} {shlex.join(cell.train_command()[1:] + extra)} "
              f"$(test -f {folder}/config.json && echo --resume)"]
     if cell.eval_command():
