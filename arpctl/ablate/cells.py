@@ -261,7 +261,7 @@ def cell_script(cell: Cell, arpctl: str, runtime: list[str] = (), threads: int |
     `threads`: the cell's share of the cores, when cells run side by side here."""
     folder = shlex.quote(str(cell.folder))
     # a share of the cores each: the cells fill them, and an evaluation process beside each would
-    # oversubscribe them (two reach cells side by side took longer so; CHANGELOG). --set wins over it.
+    # oversubscribe them (two reach cells side by side took 1.23x as long; CHANGELOG). --set wins over it.
     shared = ["--threads", str(threads), "--eval-async", "off"] if threads else []
     extra = list(runtime) + shared
     parts = [f"{arpctl} {shlex.join(cell.train_command()[1:] + extra)} "
