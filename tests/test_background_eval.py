@@ -13,14 +13,11 @@ from arpctl.evaluate import rollout
 from arpctl.evaluate.background import BackgroundEvaluator
 from arpctl.train.run_folder import PENDING_DIR, describe_run, format_run, load_policy, read_run_config, snapshot_path
 from arpctl.util.errors import ArpctlError
+from arpctl.util.jsonl import read_jsonl
 from mw_fixtures import TASK, TINY, collect_demos
 
 EVAL = ["--tokenizer-epochs", "1", "--policy-epochs", "3", "--steps-per-epoch", "2", "--eval-every", "1",
         "--eval-episodes", "2", "--threads", "1"]
-
-
-def _lines(path):
-    return [json.loads(line) for line in path.read_text().splitlines()]
 
 
 @pytest.fixture(scope="module")
@@ -33,11 +30,11 @@ def runs(tmp_path_factory):
 
 
 def test_background_evaluations_are_the_in_process_ones(runs):
-    on, off = _lines(runs / "on" / "eval.jsonl"), _lines(runs / "off" / "eval.jsonl")
+    on, off = read_jsonl(runs / "on" / "eval.jsonl"), read_jsonl(runs / "off" / "eval.jsonl")
     assert [e["epoch"] for e in on] == [1, 2, 3]
     assert on == off
     # training did not notice: every metric but the clock, and the last epoch's score, as in-process
-    metrics = {mode: [{k: v for k, v in m.items() if k != "time_s"} for m in _lines(runs / mode / "metrics.jsonl")]
+    metrics = {mode: [{k: v for k, v in m.items() if k != "time_s"} for m in read_jsonl(runs / mode / "metrics.jsonl")]
                for mode in ("on", "off")}
     assert metrics["on"][-1]["score_top5"] == metrics["off"][-1]["score_top5"]
     strip = lambda ms: [{k: v for k, v in m.items() if k not in ("success_rate", "score_top5")} for m in ms]
@@ -55,7 +52,7 @@ def _evaluator(run, policy_epochs: int):
 def test_a_resumed_run_evaluates_what_a_killed_one_left_first(runs, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(runs / "on", run)
-    evaluations = _lines(run / "eval.jsonl")
+    evaluations = read_jsonl(run / "eval.jsonl")
     # killed after epoch 3's checkpoint: the evaluations of epochs 2 and 3 had not landed; epoch 4's
     # snapshot was written but its checkpoint was not, so epoch 4 is trained again
     (run / "eval.jsonl").write_text(json.dumps(evaluations[0]) + "\n")
@@ -71,7 +68,7 @@ def test_a_resumed_run_evaluates_what_a_killed_one_left_first(runs, tmp_path):
         result = evaluator.evaluate(policy, 4)  # the last epoch: waits for all three
     finally:
         evaluator.close()
-    lines = _lines(run / "eval.jsonl")
+    lines = read_jsonl(run / "eval.jsonl")
     assert [e["epoch"] for e in lines] == [1, 2, 3, 4]
     # epochs 2-4 evaluated the same weights (the final ones) on the same seeds, so they agree
     assert len({json.dumps({k: v for k, v in e.items() if k != "epoch"}) for e in lines[1:]}) == 1

@@ -246,9 +246,6 @@ class PeriodicEvaluator:
     def due(self, epoch: int, total_epochs: int) -> bool:
         return self.every > 0 and (epoch % self.every == 0 or epoch == total_epochs)
 
-    def history(self, before_epoch: int | None = None) -> list[dict]:
-        return self.log.history(before_epoch)
-
     def forget_from(self, epoch: int) -> None:
         self.log.forget_from(epoch)
 
